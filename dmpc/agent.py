@@ -1,0 +1,178 @@
+"""One DMPC agent: the Stewart-Wright-Rawlings iteration on its own block (DESIGN section 4).
+
+    python -m dmpc.closed_loop   # the in-process loop that drives N of these
+
+Per time step:  begin_step(poses); p_bar times { propose() -> exchange -> combine(candidates) };
+applied_input(); end_step().  The agent knows arrays only; who carries the candidates (a channel
+model in `dmpc simulate`, Zenoh in the swarm) is the caller's business.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from dmpc.problem import TRIALS, FormationProblem
+
+Direction = Literal["newton", "gradient"]
+Combination = Literal["bold", "safeguarded", "plain"]
+Policy = Literal["sender-exact", "consistent"]
+BOLD_STEPS = (1.0, 0.5)  # convex-step weights tried before 1/N, see `combine`
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    iterations_per_step: int = 3  # p_bar
+    direction: Direction = "newton"
+    step_initial: float = 0.1  # alpha bar
+    step_factor: float = 0.5  # beta
+    armijo: float = 0.5  # sigma
+    max_trials: int = 32  # backtracking steps before giving up on this iteration
+    combination: Combination = "bold"
+    policy: Policy = "sender-exact"
+
+    def __post_init__(self) -> None:
+        if self.iterations_per_step < 1:
+            raise ValueError(f"iterations_per_step must be >= 1, got {self.iterations_per_step}")
+        if not (0 < self.step_factor < 1 and 0 < self.armijo < 1 and self.step_initial > 0):
+            raise ValueError("need step_initial > 0 and step_factor, armijo in (0, 1)")
+
+
+def positive_definite(hess: np.ndarray, floor: float = 1e-10) -> np.ndarray:
+    """Returns the Cholesky factor of hess + tau I for the smallest tau in a doubling sequence that works."""
+    scale = max(1.0, float(np.max(np.abs(np.diag(hess)))))
+    tau = 0.0 if np.min(np.diag(hess)) > 0 else floor * scale
+    eye = np.eye(len(hess))
+    while True:
+        try:
+            return np.linalg.cholesky(hess + tau * eye)
+        except np.linalg.LinAlgError:
+            tau = max(2 * tau, floor * scale)
+
+
+def newton_direction(grad: np.ndarray, hess: np.ndarray, lower, upper, u: np.ndarray) -> np.ndarray:
+    """Returns the projected-Newton direction (Bertsekas 1982) for min J on the box.
+
+    Variables at a bound whose gradient pushes outward are held (gradient step, which projection
+    zeroes); on the free ones the Newton system with the Hessian shifted to be positive definite.
+    """
+    eps = min(1e-3, float(np.linalg.norm(u - np.clip(u - grad, lower, upper))))
+    held = ((u <= lower + eps) & (grad > 0)) | ((u >= upper - eps) & (grad < 0))
+    d = -grad.copy()
+    free = ~held
+    if free.any():
+        chol = positive_definite(hess[np.ix_(free, free)])
+        d[free] = -np.linalg.solve(chol.T, np.linalg.solve(chol, grad[free]))
+    return d
+
+
+class Agent:
+    """Agent `index` of a formation: holds its view u^p (N, H, 2) of everybody's inputs."""
+
+    def __init__(self, index: int, problem: FormationProblem, goal: np.ndarray, formation: np.ndarray,
+                 config: SolverConfig | None = None):
+        self.index = index
+        self.problem = problem
+        self.goal = np.asarray(goal, float)
+        self.formation = np.asarray(formation, float)
+        self.config = config or SolverConfig()
+        n, h = problem.agents, problem.horizon
+        self.iterate = np.zeros((n, h, 2))
+        self.poses = np.zeros((n, 3))
+        self.upper = np.tile(problem.box.upper, h)
+        self.value_function = float("nan")  # J at the current iterate
+        self.last_step_size = 0.0
+
+    def begin_step(self, poses: np.ndarray) -> None:
+        self.poses = np.asarray(poses, float)
+        self.value_function = self._value(self.iterate)
+
+    def _value(self, plans: np.ndarray) -> float:
+        return self.problem.value(self.poses, plans, self.goal, self.formation)
+
+    def propose(self) -> np.ndarray:
+        """Returns the candidate u~_i (H, 2): one projected, backtracked descent step on the own block."""
+        cfg, i = self.config, self.index
+        cost, grad, hess = self.problem.own_derivatives(i, self.poses, self.iterate, self.goal, self.formation)
+        u = self.iterate[i].ravel()
+        if cfg.direction == "newton":
+            d = newton_direction(grad, hess, -self.upper, self.upper, u)
+        else:
+            d = -grad
+        summary = self.problem.own_summary(i, self.poses, self.iterate, self.goal, self.formation)
+        alpha = cfg.step_initial
+        for _ in range(0, cfg.max_trials, TRIALS):
+            alphas = alpha * cfg.step_factor ** np.arange(TRIALS)
+            trials = np.clip(u + alphas[:, None] * d, -self.upper, self.upper)
+            values = self.problem.own_trial_values(summary, trials)
+            decrease = cfg.armijo * ((trials - u) @ grad)
+            ok = np.flatnonzero(values <= cost + np.minimum(decrease, 0.0))
+            if ok.size:
+                self.last_step_size = float(alphas[ok[0]])
+                return trials[ok[0]].reshape(-1, 2)
+            alpha = alphas[-1] * cfg.step_factor
+        self.last_step_size = 0.0
+        return self.iterate[i].copy()
+
+    def combine(self, candidates: dict[int, np.ndarray]) -> None:
+        """Convex step: u_j <- (1 - w) u_j + w u~_j for the candidates given; missing peers stay.
+
+        `combination`: `plain` uses w = 1/N. `safeguarded` checks the paper's condition
+        J(u+) <= sum_j w_j J(u~_j, u_-j) and drops the worst direction until it holds. `bold`
+        first tries w = 1 and 1/2 under the same condition, then falls back to `safeguarded`.
+        All agents with the same information take the same decision, so views stay equal.
+        """
+        n = self.problem.agents
+        cand = self.iterate.copy()
+        for j, plan in candidates.items():
+            cand[j] = plan
+        step = cand - self.iterate
+        w_plain = 1.0 / n
+        if self.config.combination == "plain":
+            self.iterate = self.iterate + w_plain * step
+            self.value_function = self._value(self.iterate)
+            return
+        weights = (BOLD_STEPS if self.config.combination == "bold" else ()) + (w_plain,)
+        # One batched call: each agent's candidate alone, then the joint steps.
+        singles = np.repeat(self.iterate[None], n, axis=0)
+        singles[np.arange(n), np.arange(n)] = cand
+        batch = np.concatenate([singles, self.iterate[None] + np.array(weights)[:, None, None, None] * step[None]])
+        values = self.problem.values(self.poses, batch, self.goal, self.formation)
+        single_values, joint_values = values[:n], values[n:]
+        bound = float(np.mean(single_values))
+        for w, v in zip(weights, joint_values, strict=True):
+            if v <= bound:
+                self.iterate = self.iterate + w * step
+                self.value_function = float(v)
+                return
+        # Safeguard: drop the worst direction, renormalise the weights, retry.
+        keep = list(np.argsort(single_values))
+        while len(keep) > 1:
+            keep.pop()
+            mask = np.zeros((n, 1, 1))
+            mask[keep] = 1.0 / len(keep)
+            trial = self.iterate + mask * step
+            v = self._value(trial)
+            if v <= float(np.mean(single_values[keep])):
+                self.iterate = trial
+                self.value_function = v
+                return
+        self.iterate = singles[keep[0]]
+        self.value_function = float(single_values[keep[0]])
+
+    def applied_input(self) -> np.ndarray:
+        """Returns u_i(t|t) (2,), the first input of the own block of the last iterate."""
+        return self.iterate[self.index, 0].copy()
+
+    def end_step(self) -> None:
+        """Warm start for t+1: every block shifted by one step, last input repeated."""
+        self.iterate = np.concatenate([self.iterate[:, 1:], self.iterate[:, -1:]], axis=1)
+
+    def shifted(self, plan: np.ndarray, steps: int) -> np.ndarray:
+        """Returns a plan (H, 2) received `steps` time steps ago, aligned to now the same way."""
+        if steps <= 0:
+            return plan
+        steps = min(steps, len(plan))
+        return np.concatenate([plan[steps:], np.repeat(plan[-1:], steps, axis=0)])

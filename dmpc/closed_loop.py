@@ -1,0 +1,188 @@
+"""The in-process closed loop: N agents, a codec, a channel and a plant (what `dmpc simulate` runs).
+
+    python -m dmpc.closed_loop        # N = 2, 20 s, prints the final value function
+
+    for t in steps:                    # the loop, as in do-mpc's examples
+        for p in range(p_bar):
+            candidates = [agent.propose() for agent in agents]
+            received = exchange(candidates)          # encode, channel, decode, best information
+            for agent in agents: agent.combine(received[agent])
+        poses = plant.step([agent.applied_input() for agent in agents])
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dmpc.agent import Agent, SolverConfig
+from dmpc.channel import IdealChannel
+from dmpc.codec import Codec, CodecError, IdentityCodec
+from dmpc.formation import DT_S, InputBox, y_error_m
+from dmpc.plant import make_plant
+from dmpc.problem import FormationProblem
+from dmpc.scenarios import Scenario
+
+
+@dataclass
+class PlanBook:
+    """What one receiver holds of each peer: the newest plan and when it was meant for (t, p)."""
+
+    plans: dict[int, tuple[int, int, np.ndarray]] = field(default_factory=dict)
+
+    def put(self, peer: int, t: int, p: int, plan: np.ndarray) -> None:
+        old = self.plans.get(peer)
+        if old is None or (t, p) >= old[:2]:
+            self.plans[peer] = (t, p, plan)
+
+    def best(self, t: int) -> dict[int, np.ndarray]:
+        """Returns the best plan of every peer for step t: newest first, older ones shifted to t."""
+        out = {}
+        for peer, (tp, _, plan) in self.plans.items():
+            steps = min(max(t - tp, 0), len(plan))
+            out[peer] = np.concatenate([plan[steps:], np.repeat(plan[-1:], steps, axis=0)]) if steps else plan
+        return out
+
+
+@dataclass
+class Outcomes:
+    """Counts of plans per receiver, by outcome (the same names as the swarm's metrics)."""
+
+    expected: np.ndarray  # (N,)
+    in_time: np.ndarray
+    late: np.ndarray
+    invalid: np.ndarray
+    republished: int = 0
+    dropped: int = 0
+
+    @classmethod
+    def zeros(cls, n: int) -> Outcomes:
+        return cls(*(np.zeros(n, dtype=int) for _ in range(4)))
+
+    def info_received(self) -> np.ndarray:
+        return np.where(self.expected > 0, self.in_time / np.maximum(self.expected, 1), 1.0)
+
+
+@dataclass
+class SimulationResult:
+    scenario: Scenario
+    horizon: int
+    iterations: int
+    codec: str
+    poses: np.ndarray  # (T, N, 3) at the start of each step
+    inputs: np.ndarray  # (T, N, 2) applied during it
+    values: np.ndarray  # (T,) value function of agent 0 at the last iterate
+    final_poses: np.ndarray  # (N, 3) after the last step
+    outcomes: Outcomes
+    wall_seconds: float
+
+    @property
+    def steps(self) -> int:
+        return len(self.values)
+
+    @property
+    def final_cost(self) -> float:
+        return float(self.values[-1]) if len(self.values) else float("nan")
+
+    @property
+    def final_y_error_m(self) -> float:
+        return y_error_m(self.final_poses, self.scenario.goal, self.scenario.formation)
+
+
+def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, solver: SolverConfig | None = None,
+             codec: Codec | None = None, channel=None, plant: str = "kinematic", box: InputBox | None = None,
+             plan_bytes: Callable[[int], int] | None = None,
+             on_step: Callable[[int, int, float], None] | None = None) -> SimulationResult:
+    """Returns the closed-loop run of `scenario`; `on_step(t, steps, value)` reports progress.
+
+    plan_bytes(latent_size) gives the wire size of one plan message (for the channel model).
+    """
+    solver = solver or SolverConfig()
+    codec = codec or IdentityCodec(box)
+    channel = channel or IdealChannel()
+    n = scenario.agents
+    if not codec.supports(horizon):
+        raise CodecError(f"codec {codec.name} does not support horizon {horizon}")
+    problem = FormationProblem(n, horizon, box=box or InputBox())
+    agents = [Agent(i, problem, scenario.goal, scenario.formation, solver) for i in range(n)]
+    books = [PlanBook() for _ in range(n)]
+    world = make_plant(plant, scenario.initial)
+    steps = math.ceil(round(duration_s / DT_S, 9))
+    size = plan_bytes(codec.latent_size(horizon)) if plan_bytes else 8 * codec.latent_size(horizon)
+    budget_s = DT_S / solver.iterations_per_step
+    outcomes = Outcomes.zeros(n)
+    poses_log, inputs_log, values = np.zeros((steps, n, 3)), np.zeros((steps, n, 2)), np.zeros(steps)
+    late: list[tuple[int, int, int, int, np.ndarray]] = []  # (receiver, sender, t, p, plan) for next iteration
+    started = time.perf_counter()
+    for t in range(steps):
+        poses = world.poses.copy()
+        poses_log[t] = poses
+        for agent in agents:
+            agent.begin_step(poses)
+        for p in range(solver.iterations_per_step):
+            proposals = np.stack([agent.propose() for agent in agents])
+            latents = codec.encode(proposals)
+            try:
+                rebuilt = codec.decode(latents, horizon)
+                valid = np.ones(n, dtype=bool)
+            except CodecError:
+                rebuilt, valid = _decode_each(codec, latents, horizon)
+            delivery = channel.deliver(t, p, [size] * n, budget_s)
+            outcomes.republished += delivery.republished
+            outcomes.dropped += delivery.dropped
+            for r, s, tp, pp, plan in late:
+                books[r].put(s, tp, pp, plan)
+            late = []
+            for r in range(n):
+                for s in range(n):
+                    if r == s:
+                        continue
+                    outcomes.expected[r] += 1
+                    if not (delivery.in_time[r, s] or delivery.late[r, s]):
+                        continue
+                    if not valid[s]:
+                        outcomes.invalid[r] += 1
+                    elif delivery.in_time[r, s]:
+                        outcomes.in_time[r] += 1
+                        books[r].put(s, t, p, rebuilt[s])
+                    else:
+                        outcomes.late[r] += 1
+                        late.append((r, s, t, p, rebuilt[s]))
+            for i, agent in enumerate(agents):
+                received = books[i].best(t)
+                own = rebuilt[i] if solver.policy == "consistent" and valid[i] else proposals[i]
+                received[i] = own
+                agent.combine(received)
+        values[t] = agents[0].value_function
+        inputs = np.stack([agent.applied_input() for agent in agents])
+        inputs_log[t] = inputs
+        world.step(inputs)
+        for agent in agents:
+            agent.end_step()
+        if on_step:
+            on_step(t, steps, values[t])
+    return SimulationResult(scenario, horizon, solver.iterations_per_step, codec.name, poses_log, inputs_log,
+                            values, world.poses.copy(), outcomes, time.perf_counter() - started)
+
+
+def _decode_each(codec: Codec, latents: np.ndarray, horizon: int):
+    rebuilt = np.zeros((len(latents), horizon, 2))
+    valid = np.zeros(len(latents), dtype=bool)
+    for s, lat in enumerate(latents):
+        try:
+            rebuilt[s] = codec.decode(lat[None], horizon)[0]
+            valid[s] = True
+        except CodecError:
+            pass
+    return rebuilt, valid
+
+
+if __name__ == "__main__":
+    from dmpc.scenarios import test_scenario
+
+    res = simulate(test_scenario(2, 0), duration_s=20.0)
+    print(f"steps={res.steps} final value function={res.final_cost:.3e} wall={res.wall_seconds:.1f}s")

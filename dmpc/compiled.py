@@ -1,0 +1,116 @@
+"""Native versions of CasADi functions, called through ctypes with preallocated buffers.
+
+CasADi's virtual machine evaluates the own-block Hessian (H = 25) in about 200 us, and a call
+from Python costs 10-30 us per argument in conversions alone. The same function generated as C,
+compiled with gcc -O1 and called through its C API on fixed numpy buffers costs about 90 us in
+all (measured here; BENCHMARKS.md has the current numbers). Code generation is deterministic, so
+the shared object is cached under the hash of its C source in $DMPC_CACHE_DIR (default
+~/.cache/dmpc). This is a build cache, the one place the core touches files. DMPC_JIT=0, or no C
+compiler, falls back to CasADi's virtual machine behind the same interface.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+_real_p = ctypes.POINTER(ctypes.c_double)
+_int = ctypes.c_longlong  # casadi_int is long long in the generated code
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("DMPC_CACHE_DIR", Path.home() / ".cache" / "dmpc")) / "casadi"
+
+
+def jit_enabled() -> bool:
+    return os.environ.get("DMPC_JIT", "1") != "0" and shutil.which(os.environ.get("CC", "gcc")) is not None
+
+
+def _build(fn: ca.Function) -> Path:
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False, "casadi_int": "long long"})
+        gen.add(fn)
+        gen.generate(f"{tmp}/")
+        source = Path(tmp) / f"{fn.name()}.c"
+        digest = hashlib.sha256(source.read_bytes() + ca.__version__.encode()).hexdigest()[:16]
+        target = cache_dir() / f"{fn.name()}_{digest}.so"
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            partial = target.with_suffix(f".{os.getpid()}.tmp")
+            cc = os.environ.get("CC", "gcc")
+            subprocess.run([cc, "-O1", "-fPIC", "-shared", str(source), "-o", str(partial)], check=True)
+            partial.replace(target)  # atomic: concurrent builders never load a half-written file
+    return target
+
+
+class Compiled:
+    """A CasADi function evaluated on fixed buffers: `f(*arrays) -> tuple of arrays`.
+
+    Inputs are copied into column-major buffers of the function's dense input shapes; the returned
+    arrays are the output buffers themselves, overwritten by the next call (copy to keep them).
+    """
+
+    def __init__(self, fn: ca.Function, native: bool | None = None):
+        self.name = fn.name()
+        for i in range(fn.n_in()):
+            if not fn.sparsity_in(i).is_dense():
+                raise ValueError(f"{self.name}: input {i} must be dense")
+        self._ins = [np.zeros(fn.sparsity_in(i).shape, order="F") for i in range(fn.n_in())]
+        # Outputs may be sparse (a Hessian with structural zeros): keep the sparsity to densify.
+        self._out_sp = [fn.sparsity_out(i) for i in range(fn.n_out())]
+        self._outs = [np.zeros(sp.shape, order="F") for sp in self._out_sp]
+        self._nnz = [np.zeros(sp.nnz()) for sp in self._out_sp]
+        self._fn = fn
+        self.native = jit_enabled() if native is None else native
+        if self.native:
+            self._load(_build(fn))
+
+    def _load(self, path: Path) -> None:
+        lib = ctypes.CDLL(str(path))
+        self._lib = lib  # keep the library alive
+        work = getattr(lib, f"{self.name}_work")
+        sizes = [_int() for _ in range(4)]
+        work(*[ctypes.byref(s) for s in sizes])
+        n_arg, n_res, n_iw, n_w = (s.value for s in sizes)
+        self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
+        self._w = np.zeros(max(n_w, 1))
+        self._arg = (_real_p * max(n_arg, len(self._ins)))()
+        self._res = (_real_p * max(n_res, len(self._outs)))()
+        for i, buf in enumerate(self._ins):
+            self._arg[i] = buf.ctypes.data_as(_real_p)
+        for i, buf in enumerate(self._nnz):
+            self._res[i] = buf.ctypes.data_as(_real_p)
+        self._dense = [sp.is_dense() for sp in self._out_sp]
+        for i, dense in enumerate(self._dense):
+            if dense:  # write straight into the output array
+                self._res[i] = self._outs[i].ctypes.data_as(_real_p)
+        self._call = getattr(lib, self.name)
+        self._call.restype = ctypes.c_int
+        self._call_args = (self._arg, self._res, self._iw.ctypes.data_as(ctypes.POINTER(_int)),
+                           self._w.ctypes.data_as(_real_p), ctypes.c_int(0))
+        self._rows_cols = [(np.array(sp.row()), np.array(sp.get_col())) for sp in self._out_sp]
+
+    def __call__(self, *args) -> tuple[np.ndarray, ...]:
+        for buf, a in zip(self._ins, args, strict=True):
+            buf[...] = a if np.ndim(a) == buf.ndim else np.reshape(a, buf.shape, order="F")
+        if not self.native:
+            res = self._fn.call([ca.DM(b) for b in self._ins])
+            for out, r in zip(self._outs, res, strict=True):
+                out[...] = np.asarray(ca.densify(r))
+            return tuple(self._outs)
+        if self._call(*self._call_args):
+            raise RuntimeError(f"{self.name}: native evaluation failed")
+        for i, dense in enumerate(self._dense):
+            if not dense:
+                rows, cols = self._rows_cols[i]
+                self._outs[i][...] = 0.0
+                self._outs[i][rows, cols] = self._nnz[i]
+        return tuple(self._outs)
