@@ -46,6 +46,7 @@ class MediumChannel:
     jitter_s: float = 0.0
     queue_s: float | None = None  # default: one iteration budget
     seed: int = 0
+    republish: bool = True  # the paper's policy; off only to measure what it wins
     name: str = "medium"
     _busy_s: float = field(default=0.0, init=False)
     _rng: np.random.Generator = field(init=False)
@@ -84,7 +85,7 @@ class MediumChannel:
         half = budget_s / 2
         missing = [(arrivals[i, np.arange(n) != i] > half).any() for i in range(n)]
         republished = 0
-        for s in np.flatnonzero(missing):
+        for s in np.flatnonzero(missing) if self.republish else ():
             republished += 1
             dropped += not self._send(int(s), sizes[s], half, queue_s, arrivals)
         in_time = arrivals <= budget_s

@@ -96,8 +96,12 @@ class SimulationResult:
 def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, solver: SolverConfig | None = None,
              codec: Codec | None = None, channel=None, plant: str = "kinematic", box: InputBox | None = None,
              plan_bytes: Callable[[int], int] | None = None,
-             on_step: Callable[[int, int, float], None] | None = None) -> SimulationResult:
+             on_step: Callable[[int, int, float], None] | None = None,
+             record: Callable[[int, int, np.ndarray], None] | None = None) -> SimulationResult:
     """Returns the closed-loop run of `scenario`; `on_step(t, steps, value)` reports progress.
+
+    record(t, p, plan) receives agent 0's own block u_0^[p](.|t) (H, 2) for p = 0..p_bar (the
+    codec training data of the paper's section 4).
 
     plan_bytes(latent_size) gives the wire size of one plan message (for the channel model).
     """
@@ -124,13 +128,12 @@ def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, s
         for agent in agents:
             agent.begin_step(poses)
         for p in range(solver.iterations_per_step):
+            if record:
+                record(t, p, agents[0].iterate[0].copy())
             proposals = np.stack([agent.propose() for agent in agents])
-            latents = codec.encode(proposals)
-            try:
-                rebuilt = codec.decode(latents, horizon)
-                valid = np.ones(n, dtype=bool)
-            except CodecError:
-                rebuilt, valid = _decode_each(codec, latents, horizon)
+            # One message at a time, as the swarm's agents do, so both give the same numbers.
+            latents = [codec.encode(plan[None]) for plan in proposals]
+            rebuilt, valid = _decode_each(codec, latents, horizon)
             delivery = channel.deliver(t, p, [size] * n, budget_s)
             outcomes.republished += delivery.republished
             outcomes.dropped += delivery.dropped
@@ -157,6 +160,8 @@ def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, s
                 own = rebuilt[i] if solver.policy == "consistent" and valid[i] else proposals[i]
                 received[i] = own
                 agent.combine(received)
+        if record:
+            record(t, solver.iterations_per_step, agents[0].iterate[0].copy())
         values[t] = agents[0].value_function
         inputs = np.stack([agent.applied_input() for agent in agents])
         inputs_log[t] = inputs
@@ -169,12 +174,12 @@ def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, s
                             values, world.poses.copy(), outcomes, time.perf_counter() - started)
 
 
-def _decode_each(codec: Codec, latents: np.ndarray, horizon: int):
+def _decode_each(codec: Codec, latents: list[np.ndarray], horizon: int):
     rebuilt = np.zeros((len(latents), horizon, 2))
     valid = np.zeros(len(latents), dtype=bool)
     for s, lat in enumerate(latents):
         try:
-            rebuilt[s] = codec.decode(lat[None], horizon)[0]
+            rebuilt[s] = codec.decode(lat, horizon)[0]
             valid[s] = True
         except CodecError:
             pass

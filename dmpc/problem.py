@@ -13,7 +13,7 @@ about the own robot's current contribution, so no large numbers cancel near conv
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -106,7 +106,7 @@ def _own_cost_sx(horizon: int, w: CostWeights, dt: float):
     return [z0, u, p, goal, form, n], cost
 
 
-@lru_cache(maxsize=None)
+@cache
 def _own_functions(horizon: int, w: CostWeights, dt: float):
     args, cost = _own_cost_sx(horizon, w, dt)
     hess, grad = ca.hessian(cost, args[1])
@@ -115,7 +115,7 @@ def _own_functions(horizon: int, w: CostWeights, dt: float):
     return Compiled(derivs), Compiled(_batched(value, 1, TRIALS))
 
 
-@lru_cache(maxsize=None)
+@cache
 def _team_functions(agents: int, horizon: int, w: CostWeights, dt: float, batch: int):
     args, summary = _others_sx(agents, horizon, w, dt)
     others = ca.Function(f"others_n{agents}_h{horizon}", args, [summary])

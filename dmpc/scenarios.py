@@ -54,3 +54,6 @@ def training_scenario(seed: int, agents: int = 2, half_width_m: float = 10.0) ->
     rng = np.random.default_rng([1_000_003, agents, seed])
     form = line_formation(agents)
     return Scenario(formation_at(_pose(rng, half_width_m), form), np.zeros(3), form)
+
+
+test_scenario.__test__ = False  # a scenario maker, not a pytest test

@@ -1,0 +1,99 @@
+"""The `dmpc` command: one entry point, a subcommand per job.
+
+    dmpc simulate --agents 4 --horizon 20 --duration 60 --out runs/demo
+    dmpc plot runs/demo
+
+Subcommands that belong to a service live in that service (`services/<name>/main.py` has
+`cli(argv) -> int`); this module only dispatches, so `dmpc agent` never imports torch.
+Bad input exits with code 2 and one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from services.errors import UsageError
+
+# subcommand -> (module, function, one-line help); the module's function takes argv.
+SERVICE_COMMANDS = {
+    "agent": ("services.agent.main", "cli", "run one DMPC agent process on Zenoh"),
+    "simulator": ("services.simulator.main", "cli", "run the plant simulator process on Zenoh"),
+    "metrics": ("services.metrics.main", "cli", "run the metrics service (Prometheus, run records)"),
+    "codec-server": ("services.codec_trainer.main", "serve_cli", "serve codec bundles on Zenoh"),
+    "codecs": ("services.codec_trainer.main", "codecs_cli", "list installed codecs"),
+    "train": ("services.codec_trainer.main", "train_cli", "record data, train and export codecs"),
+    "swarm": ("services.swarm", "cli", "start a local multi-process swarm and run one scenario"),
+    "reproduce": ("services.reproduce", "cli", "reproduce the paper's tables and figures"),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse prints usage + exits 2; we want one line
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def parser() -> argparse.ArgumentParser:
+    top = _Parser(prog="dmpc", description="Distributed MPC of robot formations with learned communication codecs.")
+    sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sim = sub.add_parser("simulate", help="run the closed loop in one process (agents, codec, channel, plant)")
+    add_simulation_arguments(sim)
+    sim.add_argument("--out", help="write summary.json and trajectory.csv into this folder")
+    sim.add_argument("--plot", action="store_true", help="also draw the plots into --out")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    plot = sub.add_parser("plot", help="draw trajectories and value function of a run folder (PNG)")
+    plot.add_argument("run_dir")
+    for name, (_, _, text) in SERVICE_COMMANDS.items():
+        sub.add_parser(name, help=text, add_help=False)
+    return top
+
+
+def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
+    """The scenario and controller flags shared by `simulate`, `swarm` and `reproduce`."""
+    p.add_argument("--agents", type=int, default=2, help="number of robots N (>= 2)")
+    p.add_argument("--horizon", type=int, default=20, help="prediction horizon H (steps of 0.25 s)")
+    p.add_argument("--iterations", type=int, default=3, help="iterations per time step p_bar")
+    p.add_argument("--duration", type=float, default=200.0, help="simulated time T_end in seconds")
+    p.add_argument("--codec", default="none", help="codec name (see `dmpc codecs`)")
+    p.add_argument("--seed", type=int, default=0, help="scenario seed")
+    p.add_argument("--plant", default="kinematic", choices=["kinematic", "dynamic"])
+    p.add_argument("--channel", default="ideal", help="ideal | medium[:rate=BIT_S,overhead=S,loss=P,jitter=S,queue=S]")
+    p.add_argument("--policy", default=None, choices=["sender-exact", "consistent"],
+                   help="what an agent uses for its own candidate under a lossy codec (default: the codec's)")
+    p.add_argument("--direction", default="newton", choices=["newton", "gradient"])
+    p.add_argument("--combination", default="bold", choices=["bold", "safeguarded", "plain"])
+    p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if argv and argv[0] in SERVICE_COMMANDS:
+            module, function, _ = SERVICE_COMMANDS[argv[0]]
+            return int(getattr(importlib.import_module(module), function)(argv[1:]) or 0)
+        args = parser().parse_args(argv)
+        if args.command == "simulate":
+            from services.runs import run_simulation
+
+            summary = run_simulation(args)
+            print(json.dumps(summary))
+            return 0
+        if args.command == "plot":
+            from services.plots import plot_run
+
+            for path in plot_run(args.run_dir):
+                print(path)
+            return 0
+    except UsageError as err:
+        print(str(err), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dmpc: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Run folders: `dmpc simulate` from flags to summary.json and trajectory.csv.
+
+    dmpc simulate --agents 3 --duration 30 --out runs/example && cat runs/example/summary.json
+
+summary.json holds the one JSON object `dmpc simulate` prints last; trajectory.csv has one row per
+step and robot: `step,time,agent,x,y,theta,v,omega,value` (pose at the start of the step, input
+applied during it, value function of that step). `read_run` loads both back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dmpc.agent import SolverConfig
+from dmpc.channel import parse_channel
+from dmpc.closed_loop import SimulationResult, simulate
+from dmpc.codec import CodecError, make_codec
+from dmpc.formation import DT_S
+from dmpc.scenarios import test_scenario
+from services.errors import UsageError
+
+TRAJECTORY_HEADER = ["step", "time", "agent", "x", "y", "theta", "v", "omega", "value"]
+
+
+def plan_bytes(codec_name: str, latent_size: int, latent_dtype: np.dtype) -> int:
+    """Returns the wire size in bytes of one plan message of this codec."""
+    try:
+        from schemas.wire import plan_message_size
+    except ImportError:  # before the wire format exists: payload only
+        return latent_size * np.dtype(latent_dtype).itemsize
+    return plan_message_size(codec_name, latent_size, latent_dtype)
+
+
+def summary_dict(result: SimulationResult, extra: dict | None = None) -> dict:
+    """Returns the summary object of a run (the last line `dmpc simulate` prints)."""
+    info = result.outcomes.info_received()
+    out = {
+        "agents": result.scenario.agents,
+        "horizon": result.horizon,
+        "iterations": result.iterations,
+        "codec": result.codec,
+        "steps": result.steps,
+        "final_cost": result.final_cost,
+        "final_y_error": result.final_y_error_m,
+        "info_received": float(np.sum(result.outcomes.in_time) / max(np.sum(result.outcomes.expected), 1)),
+        "info_received_per_agent": [float(x) for x in info],
+        "plan_bytes": None,
+        "wall_seconds": round(result.wall_seconds, 3),
+        "republished": result.outcomes.republished,
+        "scenario": result.scenario.to_dict(),
+    }
+    out.update(extra or {})
+    return out
+
+
+def write_run(out_dir: Path, result: SimulationResult, summary: dict) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    with open(out_dir / "trajectory.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TRAJECTORY_HEADER)
+        for t in range(result.steps):
+            for i in range(result.scenario.agents):
+                numbers = (*result.poses[t, i], *result.inputs[t, i], result.values[t])
+                w.writerow([t, f"{t * DT_S:.2f}", i, *(f"{x:.17g}" for x in numbers)])
+
+
+def read_run(run_dir: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """Returns (summary, columns) of a run folder; columns are arrays keyed by the CSV header."""
+    run_dir = Path(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    with open(run_dir / "trajectory.csv") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        rows = np.array([[float(x) for x in row] for row in reader]).reshape(-1, len(header))
+    return summary, {name: rows[:, k] for k, name in enumerate(header)}
+
+
+class Progress:
+    """A one-line progress bar on stderr with rate and ETA (silent when not wanted)."""
+
+    def __init__(self, label: str, enabled: bool = True):
+        self.label, self.enabled = label, enabled
+        self.started = time.perf_counter()
+        self.last = 0.0
+
+    def __call__(self, done: int, total: int, value: float | None = None) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (now - self.last < 0.2 and done + 1 < total):
+            return
+        self.last = now
+        frac = (done + 1) / total
+        eta = (now - self.started) / frac * (1 - frac)
+        bar = "#" * int(30 * frac)
+        tail = f" J={value:.2e}" if value is not None else ""
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {done + 1}/{total} eta {eta:5.1f}s{tail}")
+        if done + 1 >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def validated(args: argparse.Namespace):
+    """Returns (scenario, solver, codec, channel) from parsed flags; raises UsageError on bad input."""
+    if args.agents < 2:
+        raise UsageError(f"dmpc: --agents must be at least 2, got {args.agents}")
+    if args.horizon < 1:
+        raise UsageError(f"dmpc: --horizon must be at least 1, got {args.horizon}")
+    if args.iterations < 1:
+        raise UsageError(f"dmpc: --iterations must be at least 1, got {args.iterations}")
+    if not args.duration > 0:
+        raise UsageError(f"dmpc: --duration must be positive, got {args.duration}")
+    try:
+        codec = make_codec(args.codec, models_dir=Path(args.models) if args.models else None)
+    except CodecError as err:
+        raise UsageError(f"dmpc: {err}") from None
+    if not codec.supports(args.horizon):
+        raise UsageError(f"dmpc: codec {args.codec} does not support --horizon {args.horizon}")
+    try:
+        channel = parse_channel(args.channel, seed=args.seed)
+    except ValueError as err:
+        raise UsageError(f"dmpc: --channel: {err}") from None
+    policy = args.policy or getattr(codec, "default_policy", "sender-exact")
+    solver = SolverConfig(iterations_per_step=args.iterations, direction=args.direction,
+                          combination=args.combination, policy=policy)
+    return test_scenario(args.agents, args.seed), solver, codec, channel
+
+
+def run_simulation(args: argparse.Namespace) -> dict:
+    """Runs `dmpc simulate` and returns its summary; writes the run folder if --out is given."""
+    scenario, solver, codec, channel = validated(args)
+    size = plan_bytes(codec.name, codec.latent_size(args.horizon), codec.latent_dtype)
+    progress = Progress(f"simulate N={args.agents} {codec.name}", enabled=not args.quiet)
+    result = simulate(scenario, args.horizon, args.duration, solver, codec, channel, args.plant,
+                      plan_bytes=lambda _: size, on_step=progress)
+    summary = summary_dict(result, {"plan_bytes": size, "seed": args.seed, "plant": args.plant,
+                                    "channel": args.channel, "policy": solver.policy, "duration": args.duration})
+    if args.out:
+        out = Path(args.out)
+        write_run(out, result, summary)
+        if args.plot:
+            from services.plots import plot_run
+
+            summary["plots"] = [str(p) for p in plot_run(out)]
+    return summary

@@ -1,0 +1,16 @@
+"""Shared fixtures; one checks that no test leaves global state changed (environment, numpy RNG)."""
+
+import os
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def global_state_unchanged():
+    env = {k: v for k, v in os.environ.items() if k != "PYTEST_CURRENT_TEST"}
+    rng = np.random.get_state()[1].copy()
+    yield
+    after = {k: v for k, v in os.environ.items() if k != "PYTEST_CURRENT_TEST"}
+    assert after == env, "a test changed os.environ"
+    assert np.array_equal(np.random.get_state()[1], rng), "a test used the global numpy RNG"
