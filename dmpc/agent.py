@@ -40,16 +40,27 @@ class SolverConfig:
             raise ValueError("need step_initial > 0 and step_factor, armijo in (0, 1)")
 
 
-def positive_definite(hess: np.ndarray, floor: float = 1e-10) -> np.ndarray:
-    """Returns the Cholesky factor of hess + tau I for the smallest tau in a doubling sequence that works."""
-    scale = max(1.0, float(np.max(np.abs(np.diag(hess)))))
-    tau = 0.0 if np.min(np.diag(hess)) > 0 else floor * scale
+def positive_definite(hess: np.ndarray, floor: float = 1e-8) -> np.ndarray:
+    """Returns the Cholesky factor of hess + tau I, tau = 0 if that works, else just past -lambda_min.
+
+    The shift is floor * max|H_ii| beyond the smallest eigenvalue. Far from the goal the own-block
+    Hessian is often strongly indefinite; one eigvalsh (about 60 us at 2H = 50) replaces the ten or
+    twenty trial factorisations of a growing-shift search.
+    """
+    diag = np.diag(hess)
+    scale = max(1.0, float(np.max(np.abs(diag))))
+    if np.min(diag) > 0:
+        try:
+            return np.linalg.cholesky(hess)
+        except np.linalg.LinAlgError:
+            pass
+    tau = max(0.0, -float(np.linalg.eigvalsh(hess)[0])) + floor * scale
     eye = np.eye(len(hess))
-    while True:
+    while True:  # rounding can leave the shifted matrix a hair short of positive definite
         try:
             return np.linalg.cholesky(hess + tau * eye)
         except np.linalg.LinAlgError:
-            tau = max(2 * tau, floor * scale)
+            tau = 2 * tau
 
 
 def newton_direction(grad: np.ndarray, hess: np.ndarray, lower, upper, u: np.ndarray) -> np.ndarray:
@@ -95,18 +106,18 @@ class Agent:
     def propose(self) -> np.ndarray:
         """Returns the candidate u~_i (H, 2): one projected, backtracked descent step on the own block."""
         cfg, i = self.config, self.index
-        cost, grad, hess = self.problem.own_derivatives(i, self.poses, self.iterate, self.goal, self.formation)
+        block = self.problem.own_derivatives(i, self.poses, self.iterate, self.goal, self.formation)
+        cost, grad = block.cost, block.grad
         u = self.iterate[i].ravel()
         if cfg.direction == "newton":
-            d = newton_direction(grad, hess, -self.upper, self.upper, u)
+            d = newton_direction(grad, block.hess, -self.upper, self.upper, u)
         else:
             d = -grad
-        summary = self.problem.own_summary(i, self.poses, self.iterate, self.goal, self.formation)
         alpha = cfg.step_initial
         for _ in range(0, cfg.max_trials, TRIALS):
             alphas = alpha * cfg.step_factor ** np.arange(TRIALS)
             trials = np.clip(u + alphas[:, None] * d, -self.upper, self.upper)
-            values = self.problem.own_trial_values(summary, trials)
+            values = self.problem.own_trial_values(block, trials)
             decrease = cfg.armijo * ((trials - u) @ grad)
             ok = np.flatnonzero(values <= cost + np.minimum(decrease, 0.0))
             if ok.size:

@@ -124,6 +124,16 @@ def _team_functions(agents: int, horizon: int, w: CostWeights, dt: float, batch:
     return Compiled(others), Compiled(value), Compiled(_batched(value, 1, batch))
 
 
+@dataclass(frozen=True)
+class OwnBlock:
+    """What agent i knows of J around its current view: value, own gradient and Hessian."""
+
+    cost: float
+    grad: np.ndarray  # (2H,)
+    hess: np.ndarray  # (2H, 2H)
+    fixed: tuple  # the others' summary, for evaluating trial own blocks
+
+
 @dataclass
 class FormationProblem:
     """J for N robots with horizon H, and what an agent needs to descend on its own block.
@@ -167,23 +177,19 @@ class FormationProblem:
         summary = self._others(poses[order].T, _columns(plans[order]), goal, formation[order].T)[0].copy()
         return poses[agent], summary, goal, formation[agent], float(self.agents)
 
-    def own_derivatives(self, agent: int, poses, plans, goal, formation):
-        """Returns (J, gradient (2H,), Hessian (2H, 2H)) with respect to plans[agent], flattened (v0, w0, v1, ...)."""
+    def own_derivatives(self, agent: int, poses, plans, goal, formation) -> OwnBlock:
+        """Returns J, gradient (2H,) and Hessian (2H, 2H) with respect to plans[agent], flattened (v0, w0, v1, ...)."""
         z0, summary, goal, form, n = self._own_args(agent, poses, plans, goal, formation)
         cost, grad, hess = self._own(z0, plans[agent].ravel(), summary, goal, form, n)
-        return float(cost[0, 0]), grad.ravel().copy(), hess.copy()
+        return OwnBlock(float(cost[0, 0]), grad.ravel().copy(), hess.copy(), (z0, summary, goal, form, n))
 
-    def own_summary(self, agent: int, poses, plans, goal, formation):
-        """Returns the fixed arguments of `own_trial_values` for agent's current view."""
-        return self._own_args(agent, poses, plans, goal, formation)
-
-    def own_trial_values(self, summary, trials: np.ndarray) -> np.ndarray:
-        """Returns J for up to TRIALS own blocks (K, 2H), the others held as in `summary`."""
+    def own_trial_values(self, block: OwnBlock, trials: np.ndarray) -> np.ndarray:
+        """Returns J for up to TRIALS own blocks (K, 2H), the others held as when `block` was taken."""
         k = len(trials)
         cols = np.empty((2 * self.horizon, TRIALS))
         cols[:, :k] = trials.T
         cols[:, k:] = trials[-1][:, None]
-        z0, p, goal, form, n = summary
+        z0, p, goal, form, n = block.fixed
         return self._own_trials(z0, cols, p, goal, form, n)[0].ravel()[:k].copy()
 
 

@@ -45,7 +45,8 @@ def test_candidate_satisfies_armijo_and_box():
     a = agents[0]
     a.iterate[:] = np.random.default_rng(0).uniform(-1, 1, a.iterate.shape)
     a.begin_step(sc.initial)
-    cost, grad, _ = a.problem.own_derivatives(0, a.poses, a.iterate, a.goal, a.formation)
+    block = a.problem.own_derivatives(0, a.poses, a.iterate, a.goal, a.formation)
+    cost, grad = block.cost, block.grad
     cand = a.propose()
     trial = a.iterate.copy()
     trial[0] = cand

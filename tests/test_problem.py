@@ -18,7 +18,8 @@ def test_own_derivatives_match_finite_differences(n, h):
     prob = FormationProblem(n, h)
     poses, plans, goal, form = _case(n, h)
     for i in range(n):
-        cost, grad, hess = prob.own_derivatives(i, poses, plans, goal, form)
+        block = prob.own_derivatives(i, poses, plans, goal, form)
+        cost, grad, hess = block.cost, block.grad, block.hess
         assert cost == pytest.approx(prob.value(poses, plans, goal, form), rel=1e-12)
         u = plans[i].ravel()
         eps = 1e-5
@@ -30,7 +31,7 @@ def test_own_derivatives_match_finite_differences(n, h):
                 p = plans.copy()
                 p[i] = (u + sign * eps * np.eye(u.size)[m]).reshape(h, 2)
                 shifted.append(p)
-                fd_hess[:, m] += sign * prob.own_derivatives(i, poses, p, goal, form)[1] / (2 * eps)
+                fd_hess[:, m] += sign * prob.own_derivatives(i, poses, p, goal, form).grad / (2 * eps)
             fd_grad[m] = (prob.value(poses, shifted[0], goal, form) - prob.value(poses, shifted[1], goal, form)) / (2 * eps)
         assert np.allclose(grad, fd_grad, rtol=1e-6, atol=1e-6 * np.abs(grad).max())
         assert np.allclose(hess, fd_hess, rtol=1e-5, atol=1e-5 * np.abs(hess).max())
@@ -48,7 +49,7 @@ def test_own_value_has_no_cancellation_near_the_goal():
     poses = formation_at(goal, form) + 1e-6
     plans = np.full((n, h, 2), 1e-7)
     exact = prob.value(poses, plans, goal, form)
-    own = prob.own_derivatives(1, poses, plans, goal, form)[0]
+    own = prob.own_derivatives(1, poses, plans, goal, form).cost
     assert 0 < exact < 1e-9
     assert own == pytest.approx(exact, rel=1e-8)
 
@@ -60,9 +61,9 @@ def test_batched_values_equal_single_values():
     batch = np.stack([plans * s for s in np.linspace(0, 1, prob.batch + 3)])  # more than one call's worth
     values = prob.values(poses, batch, goal, form)
     assert np.allclose(values, [prob.value(poses, b, goal, form) for b in batch], rtol=1e-13)
-    summary = prob.own_summary(0, poses, plans, goal, form)
+    block = prob.own_derivatives(0, poses, plans, goal, form)
     trials = np.stack([(plans[0] * s).ravel() for s in (0.0, 0.5, 1.0)])
-    own = prob.own_trial_values(summary, trials)
+    own = prob.own_trial_values(block, trials)
     for s, v in zip((0.0, 0.5, 1.0), own, strict=True):
         p = plans.copy()
         p[0] *= s

@@ -1,0 +1,60 @@
+# dmpc front door. Every target bootstraps .venv itself; `make demo` and `make test` on a fresh machine.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export PYTHONDONTWRITEBYTECODE := 1
+
+.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images reproduce system-deps clean
+
+setup: $(STAMP)
+
+# torch (extra `train`) is pinned to the CPU build on disk; it is needed by the trainer tests only.
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev,plots,train]'
+	touch $@
+
+# A real Prometheus server for the integration test (Debian package; promtool checks deploy/).
+system-deps:
+	@command -v prometheus >/dev/null 2>&1 && command -v promtool >/dev/null 2>&1 || \
+	  { echo "installing Debian package prometheus" >&2; apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq prometheus >/dev/null; }
+
+demo: setup
+	$(PY) -m services.demo
+
+simulate: setup
+	$(VENV)/bin/dmpc simulate --agents 4 --duration 100 --out runs/simulate --plot
+
+# pytest exit code 5 means no test ran: that is a failure of the run we meant.
+test: setup system-deps
+	@$(PY) -m pytest tests; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+bench: setup
+	$(PY) -m services.bench
+
+models: setup
+	nice -n 5 $(VENV)/bin/dmpc train build --out models
+
+models-quick: setup
+	$(VENV)/bin/dmpc train build --quick --out build/models-quick
+
+schemas: setup
+	$(PY) -m schemas.export
+
+swarm: setup
+	$(VENV)/bin/dmpc swarm --agents 4 --mode realtime --duration 60 --out runs/swarm
+
+reproduce: setup
+	$(VENV)/bin/dmpc reproduce all
+
+images:
+	docker buildx build --platform linux/amd64,linux/arm64 --target runtime -t dmpc-agent:latest .
+
+clean:
+	rm -rf build runs .pytest_cache

@@ -1,0 +1,126 @@
+"""Benchmarks: writes BENCHMARKS.md from measurements on this machine.
+
+    python -m services.bench            # all sections, rewrites BENCHMARKS.md
+    python -m services.bench --quick    # fewer repetitions, prints only
+
+Sections: one agent iteration (own step plus convex step) per N and H, closed-loop steps per
+second, and the sections of the codec and swarm benchmarks when their scripts are there.
+Timings are medians over many calls; the machine is shared, so compare within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dmpc.agent import Agent, SolverConfig
+from dmpc.closed_loop import simulate
+from dmpc.plant import KinematicPlant
+from dmpc.problem import FormationProblem
+from dmpc.scenarios import test_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMAND = "make bench  (python -m services.bench)"
+
+
+def agent_iteration_us(agents: int, horizon: int, repeats: int) -> tuple[float, float, float]:
+    """Returns median microseconds of (own step, convex step, both) for agent 0 mid-manoeuvre."""
+    sc = test_scenario(agents, seed=1)
+    prob = FormationProblem(agents, horizon)
+    team = [Agent(i, prob, sc.goal, sc.formation, SolverConfig()) for i in range(agents)]
+    plant = KinematicPlant(sc.initial)
+    for _ in range(20):  # warm up into a realistic state: moving, inputs partly on their bounds
+        for a in team:
+            a.begin_step(plant.poses)
+        for _ in range(3):
+            cands = {a.index: a.propose() for a in team}
+            for a in team:
+                a.combine(cands)
+        plant.step(np.stack([a.applied_input() for a in team]))
+        for a in team:
+            a.end_step()
+    for a in team:
+        a.begin_step(plant.poses)
+    cands = {a.index: a.propose() for a in team}
+    me = team[0]
+    start = me.iterate.copy()
+    own, convex = [], []
+    for _ in range(repeats):
+        me.iterate = start.copy()
+        t0 = time.perf_counter()
+        cands[0] = me.propose()
+        t1 = time.perf_counter()
+        me.combine(cands)
+        t2 = time.perf_counter()
+        own.append(t1 - t0)
+        convex.append(t2 - t1)
+    own_us, convex_us = np.median(own) * 1e6, np.median(convex) * 1e6
+    return own_us, convex_us, float(np.median(np.add(own, convex)) * 1e6)
+
+
+def closed_loop_steps_per_s(agents: int, horizon: int, duration_s: float) -> float:
+    res = simulate(test_scenario(agents, seed=0), horizon, duration_s, SolverConfig())
+    return res.steps / res.wall_seconds
+
+
+def core_section(quick: bool) -> list[str]:
+    repeats = 100 if quick else 1000
+    rows = ["## Core: one agent iteration", "",
+            "Own step (derivatives, projected Newton direction, batched line search) plus convex step",
+            "(N + 3 candidate values in one call), agent 0 after 20 steps of a test scenario, p_bar = 3.",
+            f"Median of {repeats} iterations. Target: at most 1 ms at N = 8, H = 25.", "",
+            "| N | H | own step (us) | convex step (us) | iteration (us) |", "|---|---|---|---|---|"]
+    for agents, horizon in [(2, 20), (4, 20), (8, 20), (8, 25)]:
+        own, convex, both = agent_iteration_us(agents, horizon, repeats)
+        rows.append(f"| {agents} | {horizon} | {own:.0f} | {convex:.0f} | {both:.0f} |")
+        print(rows[-1], file=sys.stderr)
+    sps = closed_loop_steps_per_s(4, 20, 20.0 if quick else 100.0)
+    rows += ["", "## Core: closed loop", "",
+             "`dmpc simulate` loop (4 agents in one process, each doing its own and convex step, codec `none`,",
+             "ideal channel, kinematic plant), N = 4, H = 20, p_bar = 3.", "",
+             "| N | H | p_bar | steps per second |", "|---|---|---|---|", f"| 4 | 20 | 3 | {sps:.1f} |"]
+    return rows
+
+
+def plugin_sections(quick: bool) -> list[str]:
+    """Returns the rows of the codec and swarm benchmarks (modules with `markdown(quick) -> list[str]`)."""
+    rows: list[str] = []
+    for module in ("services.codec_trainer.bench", "services.bench_swarm", "services.reproduce_bench"):
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError:
+            continue
+        if hasattr(mod, "markdown"):
+            rows += ["", *mod.markdown(quick)]
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
+    args = ap.parse_args(argv)
+    cpu = subprocess.run(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"], capture_output=True, text=True)
+    rows = ["# Benchmarks", "", f"Produced by `{COMMAND}` on {time.strftime('%Y-%m-%d')}, "
+            f"{cpu.stdout.strip() or platform.processor()}, Python {platform.python_version()}.",
+            "These machines are shared and noisy: read the numbers as ratios within one run.", ""]
+    rows += core_section(args.quick)
+    rows += plugin_sections(args.quick)
+    text = "\n".join(rows) + "\n"
+    if args.quick:
+        print(text)
+    else:
+        Path(args.out).write_text(text)
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
