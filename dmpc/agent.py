@@ -40,12 +40,14 @@ class SolverConfig:
             raise ValueError("need step_initial > 0 and step_factor, armijo in (0, 1)")
 
 
-def positive_definite(hess: np.ndarray, floor: float = 1e-8) -> np.ndarray:
-    """Returns the Cholesky factor of hess + tau I, tau = 0 if that works, else just past -lambda_min.
+def positive_definite(hess: np.ndarray, floor: float = 1e-10, margin: float = 0.0) -> np.ndarray:
+    """Returns the Cholesky factor of hess + tau I: tau = 0 if hess is positive definite, else
+    tau = (1 + margin) |lambda_min| + floor max|H_ii|.
 
-    The shift is floor * max|H_ii| beyond the smallest eigenvalue. Far from the goal the own-block
-    Hessian is often strongly indefinite; one eigvalsh (about 60 us at 2H = 50) replaces the ten or
-    twenty trial factorisations of a growing-shift search.
+    Far from the goal the own-block Hessian is often strongly indefinite. One eigvalsh (about
+    60 us at 2H = 50) replaces the ten to twenty trial factorisations of a growing shift. The
+    nearly singular result can give a Newton step that no backtracking accepts; `propose` then
+    falls back to the gradient. docs/CONVERGENCE.md compares this with a larger margin.
     """
     diag = np.diag(hess)
     scale = max(1.0, float(np.max(np.abs(diag))))
@@ -54,7 +56,7 @@ def positive_definite(hess: np.ndarray, floor: float = 1e-8) -> np.ndarray:
             return np.linalg.cholesky(hess)
         except np.linalg.LinAlgError:
             pass
-    tau = max(0.0, -float(np.linalg.eigvalsh(hess)[0])) + floor * scale
+    tau = (1 + margin) * max(0.0, -float(np.linalg.eigvalsh(hess)[0])) + floor * scale
     eye = np.eye(len(hess))
     while True:  # rounding can leave the shifted matrix a hair short of positive definite
         try:
@@ -95,6 +97,7 @@ class Agent:
         self.upper = np.tile(problem.box.upper, h)
         self.value_function = float("nan")  # J at the current iterate
         self.last_step_size = 0.0
+        self.weight_counts: dict[str, int] = {}  # which convex-step weight was taken, how often
 
     def begin_step(self, poses: np.ndarray) -> None:
         self.poses = np.asarray(poses, float)
@@ -107,25 +110,35 @@ class Agent:
         """Returns the candidate u~_i (H, 2): one projected, backtracked descent step on the own block."""
         cfg, i = self.config, self.index
         block = self.problem.own_derivatives(i, self.poses, self.iterate, self.goal, self.formation)
-        cost, grad = block.cost, block.grad
+        grad = block.grad
         u = self.iterate[i].ravel()
         if cfg.direction == "newton":
             d = newton_direction(grad, block.hess, -self.upper, self.upper, u)
         else:
             d = -grad
+        step = self._backtrack(block, u, d)
+        if step is None and cfg.direction == "newton":  # Newton found no Armijo step: the gradient always can
+            step = self._backtrack(block, u, -grad)
+        if step is None:
+            self.last_step_size = 0.0
+            return self.iterate[i].copy()
+        return step.reshape(-1, 2)
+
+    def _backtrack(self, block, u: np.ndarray, d: np.ndarray) -> np.ndarray | None:
+        """Returns the first projected trial P(u + alpha d), alpha = alpha_bar beta^m, meeting Armijo."""
+        cfg = self.config
         alpha = cfg.step_initial
         for _ in range(0, cfg.max_trials, TRIALS):
             alphas = alpha * cfg.step_factor ** np.arange(TRIALS)
             trials = np.clip(u + alphas[:, None] * d, -self.upper, self.upper)
             values = self.problem.own_trial_values(block, trials)
-            decrease = cfg.armijo * ((trials - u) @ grad)
-            ok = np.flatnonzero(values <= cost + np.minimum(decrease, 0.0))
+            decrease = cfg.armijo * ((trials - u) @ block.grad)
+            ok = np.flatnonzero(values <= block.cost + np.minimum(decrease, 0.0))
             if ok.size:
                 self.last_step_size = float(alphas[ok[0]])
-                return trials[ok[0]].reshape(-1, 2)
+                return trials[ok[0]]
             alpha = alphas[-1] * cfg.step_factor
-        self.last_step_size = 0.0
-        return self.iterate[i].copy()
+        return None
 
     def combine(self, candidates: dict[int, np.ndarray]) -> None:
         """Convex step: u_j <- (1 - w) u_j + w u~_j for the candidates given; missing peers stay.
@@ -142,8 +155,7 @@ class Agent:
         step = cand - self.iterate
         w_plain = 1.0 / n
         if self.config.combination == "plain":
-            self.iterate = self.iterate + w_plain * step
-            self.value_function = self._value(self.iterate)
+            self._take(self.iterate + w_plain * step, self._value(self.iterate + w_plain * step), "1/N")
             return
         weights = (BOLD_STEPS if self.config.combination == "bold" else ()) + (w_plain,)
         # One batched call: each agent's candidate alone, then the joint steps.
@@ -155,8 +167,7 @@ class Agent:
         bound = float(np.mean(single_values))
         for w, v in zip(weights, joint_values, strict=True):
             if v <= bound:
-                self.iterate = self.iterate + w * step
-                self.value_function = float(v)
+                self._take(self.iterate + w * step, float(v), "1/N" if w == w_plain else f"{w:g}")
                 return
         # Safeguard: drop the worst direction, renormalise the weights, retry.
         keep = list(np.argsort(single_values))
@@ -167,11 +178,14 @@ class Agent:
             trial = self.iterate + mask * step
             v = self._value(trial)
             if v <= float(np.mean(single_values[keep])):
-                self.iterate = trial
-                self.value_function = v
+                self._take(trial, v, "dropped")
                 return
-        self.iterate = singles[keep[0]]
-        self.value_function = float(single_values[keep[0]])
+        self._take(singles[keep[0]], float(single_values[keep[0]]), "dropped")
+
+    def _take(self, iterate: np.ndarray, value: float, weight: str) -> None:
+        self.iterate = iterate
+        self.value_function = value
+        self.weight_counts[weight] = self.weight_counts.get(weight, 0) + 1
 
     def applied_input(self) -> np.ndarray:
         """Returns u_i(t|t) (2,), the first input of the own block of the last iterate."""

@@ -79,6 +79,7 @@ class SimulationResult:
     final_poses: np.ndarray  # (N, 3) after the last step
     outcomes: Outcomes
     wall_seconds: float
+    weight_counts: dict[str, int] = field(default_factory=dict)  # agent 0's convex-step weights taken
 
     @property
     def steps(self) -> int:
@@ -171,7 +172,8 @@ def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, s
         if on_step:
             on_step(t, steps, values[t])
     return SimulationResult(scenario, horizon, solver.iterations_per_step, codec.name, poses_log, inputs_log,
-                            values, world.poses.copy(), outcomes, time.perf_counter() - started)
+                            values, world.poses.copy(), outcomes, time.perf_counter() - started,
+                            dict(agents[0].weight_counts))
 
 
 def _decode_each(codec: Codec, latents: list[np.ndarray], horizon: int):

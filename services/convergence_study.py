@@ -22,12 +22,12 @@ from dmpc.scenarios import test_scenario
 T_END_S = {2: 200.0, 3: 200.0, 4: 200.0, 5: 300.0, 6: 450.0}  # the paper's durations
 
 
-def _run(job: tuple[str, int, int, int]) -> tuple[str, int, int, float]:
+def _run(job: tuple[str, int, int, int]) -> tuple[str, int, int, float, dict[str, int]]:
     variant, agents, seed, horizon = job
     combination, _, direction = variant.partition("/")
     solver = SolverConfig(combination=combination, direction=direction or "newton")
     res = simulate(test_scenario(agents, seed), horizon, T_END_S.get(agents, 450.0), solver)
-    return variant, agents, seed, res.final_cost
+    return variant, agents, seed, res.final_cost, res.weight_counts
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,16 +40,25 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     jobs = [(v, n, s, args.horizon) for v in args.variants for n in args.agents for s in range(args.seeds)]
     finals: dict[tuple[str, int], list[float]] = {}
+    weights: dict[tuple[str, int], dict[str, int]] = {}
     with mp.get_context("spawn").Pool(args.workers) as pool:
-        for k, (variant, agents, seed, final) in enumerate(pool.imap_unordered(_run, jobs)):
+        for k, (variant, agents, seed, final, counts) in enumerate(pool.imap_unordered(_run, jobs)):
             finals.setdefault((variant, agents), []).append(final)
+            total = weights.setdefault((variant, agents), {})
+            for w, c in counts.items():
+                total[w] = total.get(w, 0) + c
             sys.stderr.write(f"\r{k + 1}/{len(jobs)} {variant} N={agents} seed={seed}: {final:.2e}   ")
     sys.stderr.write("\n")
-    print(f"| variant | N | H | below 1e-10 | median | max |  (T_end per N: {T_END_S}, seeds 0..{args.seeds - 1})")
-    print("|---|---|---|---|---|---|")
+    print(f"T_end per N: {T_END_S}, seeds 0..{args.seeds - 1}; weights: the convex-step weight agent 0 took\n")
+    print("| variant | N | H | below 1e-10 | median | max | weights taken |")
+    print("|---|---|---|---|---|---|---|")
     for (variant, agents), values in sorted(finals.items()):
         v = np.array(values)
-        print(f"| {variant} | {agents} | {args.horizon} | {int(np.sum(v < 1e-10))}/{len(v)} | {np.median(v):.2e} | {v.max():.2e} |")
+        counts = weights[(variant, agents)]
+        total = max(sum(counts.values()), 1)
+        taken = ", ".join(f"{w}: {c / total:.0%}" for w, c in sorted(counts.items()))
+        print(f"| {variant} | {agents} | {args.horizon} | {int(np.sum(v < 1e-10))}/{len(v)} | {np.median(v):.2e} "
+              f"| {v.max():.2e} | {taken} |")
     return 0
 
 

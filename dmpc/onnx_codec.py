@@ -1,0 +1,167 @@
+"""The learned codecs at run time: an ONNX encoder/decoder pair run by onnxruntime (DESIGN section 5).
+
+    python -c "from dmpc.codec import make_codec; c = make_codec('lstm-fflh'); print(c.supports(25))"
+
+A bundle is models/<name>/{encoder.onnx, decoder.onnx, manifest.json}, written by
+`dmpc train build`. Loading checks the manifest against the files (sha256) and the graphs'
+inputs and outputs; any mismatch is a `CodecError` at load time, never a crash later. Sessions run
+on one thread with spinning off, so a codec never competes with the solver for the CPU.
+
+Horizons: shred and ae decode the H they were trained for (20). The LSTM decoders rebuild the plan
+backwards (step tau emits u(H - tau)), so the first H steps of one recurrence serve every H; the
+graph is unrolled for the manifest's largest H (25: the trained 20..25) and accepts H from 18
+(the paper's shortest test horizon) up to that. Longer horizons need only a re-export with
+`dmpc train export --max-horizon`, no retraining.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from dmpc.codec import CodecError, check_latents, denormalise, normalise, register
+from dmpc.formation import InputBox
+
+LEARNED = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
+FORMAT = "dmpc-codec/1"
+
+
+def default_models_dir() -> Path:
+    """Returns $DMPC_MODELS_DIR, or the models/ folder shipped beside the package."""
+    env = os.environ.get("DMPC_MODELS_DIR")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "models"
+
+
+def read_manifest(bundle: Path, kind: str) -> dict:
+    """Returns the manifest of a bundle after checking every listed file's sha256; raises CodecError."""
+    path = bundle / "manifest.json"
+    if not path.is_file():
+        raise CodecError(f"codec bundle {bundle}: no manifest.json (run `dmpc train build`)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CodecError(f"codec bundle {bundle}: manifest.json is not valid JSON ({err})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("kind") != kind:
+        raise CodecError(f"codec bundle {bundle}: manifest is not a {FORMAT} {kind!r} manifest")
+    files = manifest.get("files")
+    if not isinstance(files, dict) or not files:
+        raise CodecError(f"codec bundle {bundle}: manifest lists no files")
+    for name, meta in files.items():
+        file = bundle / name
+        if not file.is_file():
+            raise CodecError(f"codec bundle {bundle}: {name} is missing")
+        digest = hashlib.sha256(file.read_bytes()).hexdigest()
+        if not isinstance(meta, dict) or digest != meta.get("sha256"):
+            raise CodecError(f"codec bundle {bundle}: {name} does not match the manifest (sha256 {digest[:12]})")
+    return manifest
+
+
+def _session(model: bytes | str):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+
+
+class OnnxCodec:
+    """A learned codec from a bundle: float32 latents of size 10, plans normalised by the input box."""
+
+    latent_dtype = np.dtype("<f4")
+
+    def __init__(self, bundle: Path, box: InputBox | None = None):
+        self.bundle, self.box = Path(bundle), box or InputBox()
+        self.manifest = read_manifest(self.bundle, "onnx")
+        m = self.manifest
+        try:
+            self.name = str(m["name"])
+            self.size = int(m["latent_size"])
+            lo, hi = (int(v) for v in m["horizon_range"])
+            self.reverse = m["decoder_output"] == "reverse_steps"
+        except (KeyError, TypeError, ValueError) as err:
+            raise CodecError(f"codec bundle {bundle}: manifest field missing or malformed ({err})") from None
+        if not (1 <= lo <= hi and self.size >= 1):
+            raise CodecError(f"codec bundle {bundle}: bad horizon range or latent size in manifest")
+        self.horizons = (lo, hi)
+        try:
+            self._enc = _session(str(self.bundle / "encoder.onnx"))
+            self._dec = _session(str(self.bundle / "decoder.onnx"))
+        except Exception as err:  # onnxruntime raises its own types for unreadable or invalid graphs
+            raise CodecError(f"codec bundle {bundle}: cannot load ONNX ({type(err).__name__}: {err})") from None
+        self._check_graphs()
+
+    def _check_graphs(self) -> None:
+        enc_in, enc_out = self._enc.get_inputs(), self._enc.get_outputs()
+        dec_in, dec_out = self._dec.get_inputs(), self._dec.get_outputs()
+        want_out = "steps" if self.reverse else "plans"
+        ok = ([i.name for i in enc_in] == ["plans"] and [o.name for o in enc_out] == ["latent"]
+              and [i.name for i in dec_in] == ["latent"] and [o.name for o in dec_out] == [want_out]
+              and enc_out[0].shape[-1] == self.size and dec_in[0].shape[-1] == self.size)
+        steps = dec_out[0].shape[1] if len(dec_out) == 1 and len(dec_out[0].shape) == 3 else None
+        if not ok or steps != self.horizons[1]:
+            raise CodecError(f"codec bundle {self.bundle}: ONNX inputs/outputs do not match the manifest")
+
+    def supports(self, horizon: int) -> bool:
+        return self.horizons[0] <= horizon <= self.horizons[1]
+
+    def latent_size(self, horizon: int) -> int:
+        return self.size
+
+    def _check_horizon(self, horizon: int) -> None:
+        if not self.supports(horizon):
+            raise CodecError(f"{self.name}: horizon {horizon} outside {self.horizons[0]}..{self.horizons[1]}")
+
+    def encode(self, plans: np.ndarray) -> np.ndarray:
+        """Returns float32 latents (B, 10) for plans (B, H, 2) in physical units."""
+        plans = np.asarray(plans, dtype=np.float64)
+        if plans.ndim != 3 or plans.shape[2] != 2:
+            raise CodecError(f"{self.name}: expected plans (B, H, 2), got {plans.shape}")
+        self._check_horizon(plans.shape[1])
+        x = normalise(plans, self.box).astype(np.float32)
+        return self._enc.run(None, {"plans": x})[0]
+
+    def decode(self, latents: np.ndarray, horizon: int) -> np.ndarray:
+        """Returns plans (B, H, 2) in physical units; raises CodecError for a bad latent or horizon."""
+        self._check_horizon(horizon)
+        z = check_latents(latents, self.size, self.name).astype(np.float32)
+        if not np.all(np.isfinite(z)):
+            raise CodecError(f"{self.name}: latent overflows float32")
+        out = self._dec.run(None, {"latent": z})[0]
+        if self.reverse:
+            out = out[:, :horizon][:, ::-1]
+        plans = denormalise(out.astype(np.float64), self.box)
+        if not np.all(np.isfinite(plans)):
+            raise CodecError(f"{self.name}: decoded plan is not finite")
+        return plans
+
+
+def _factory(name: str):
+    def make(box: InputBox, models_dir: Path | None) -> OnnxCodec:
+        return OnnxCodec(Path(models_dir or default_models_dir()) / name, box)
+
+    return make
+
+
+def installed(models_dir: Path | None = None) -> list[str]:
+    """Returns the names of the ONNX bundles present (manifest kind onnx) in a models folder."""
+    root = Path(models_dir or default_models_dir())
+    names = []
+    for manifest in sorted(root.glob("*/manifest.json")):
+        try:
+            if json.loads(manifest.read_text()).get("kind") == "onnx":
+                names.append(manifest.parent.name)
+        except (OSError, ValueError, AttributeError):
+            continue
+    return names
+
+
+for _name in sorted(set(LEARNED) | set(installed())):
+    register(_name, _factory(_name))
