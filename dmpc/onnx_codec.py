@@ -131,9 +131,10 @@ class OnnxCodec:
     def decode(self, latents: np.ndarray, horizon: int) -> np.ndarray:
         """Returns plans (B, H, 2) in physical units; raises CodecError for a bad latent or horizon."""
         self._check_horizon(horizon)
-        z = check_latents(latents, self.size, self.name).astype(np.float32)
-        if not np.all(np.isfinite(z)):
+        z = check_latents(latents, self.size, self.name)
+        if np.max(np.abs(z), initial=0.0) > np.finfo(np.float32).max:
             raise CodecError(f"{self.name}: latent overflows float32")
+        z = z.astype(np.float32)
         out = self._dec.run(None, {"latent": z})[0]
         if self.reverse:
             out = out[:, :horizon][:, ::-1]

@@ -1,0 +1,33 @@
+"""Prometheus metrics of one agent process (DESIGN section 8); names are what the Grafana dashboard reads.
+
+    curl -s localhost:9100/metrics | grep ^dmpc_      # while `dmpc agent ... --metrics-port 9100` runs
+
+Module-level objects, labels bounded: `agent` (this process's id), `peer` (0..N-1 or `unknown`),
+`outcome` (in_time, late, stale, invalid).
+"""
+
+from __future__ import annotations
+
+from prometheus_client import Counter, Gauge, Histogram
+
+LATENCY_BUCKETS_S = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
+
+PLANS_SENT = Counter("dmpc_plans_sent_total", "Plan messages published (republished ones included)", ["agent"])
+PLANS_REPUBLISHED = Counter("dmpc_plans_republished_total", "Plans republished at half the budget", ["agent"])
+PLANS_RECEIVED = Counter("dmpc_plans_received_total", "Plan messages received, by outcome",
+                         ["agent", "peer", "outcome"])
+INFO_RECEIVED = Gauge("dmpc_info_received_ratio", "Plans used in time / plans expected, this run", ["agent"])
+ITERATION_SECONDS = Histogram("dmpc_iteration_seconds", "Wall time of one DMPC iteration", ["agent"],
+                              buckets=LATENCY_BUCKETS_S)
+SOLVE_SECONDS = Histogram("dmpc_solve_seconds", "Wall time of propose + combine in one iteration", ["agent"],
+                          buckets=LATENCY_BUCKETS_S)
+ENCODE_SECONDS = Histogram("dmpc_encode_seconds", "Codec encode time of one plan", ["agent"],
+                           buckets=LATENCY_BUCKETS_S)
+DECODE_SECONDS = Histogram("dmpc_decode_seconds", "Codec decode time of one plan", ["agent"],
+                           buckets=LATENCY_BUCKETS_S)
+PLAN_BYTES = Counter("dmpc_plan_bytes_total", "Bytes of plan messages published", ["agent"])
+PLAN_MESSAGE_BYTES = Gauge("dmpc_plan_message_bytes", "Wire size of one plan message", ["agent"])
+VALUE_FUNCTION = Gauge("dmpc_value_function", "Value function J at the last iterate of the step", ["agent"])
+INVALID_MESSAGES = Counter("dmpc_invalid_messages_total", "Malformed state or run messages dropped",
+                           ["agent", "key"])
+TIME_STEP = Gauge("dmpc_time_step", "Current time step t", ["agent"])

@@ -1,0 +1,76 @@
+"""Benchmark every installed codec: encode / decode time per message and bytes on the wire.
+
+    python -m services.codec_trainer.bench --calls 2000          # Markdown rows for BENCHMARKS.md
+
+Times are the median over `--calls` calls of the codec's public `encode` / `decode` (numpy in,
+numpy out, including normalisation and checks), at batch 1 and batch 7 (= N - 1 peers of N = 8,
+one call decoding all of them; the per-message time is that call divided by 7). Decode is timed at
+H = 20, and at H = 25 for codecs that accept it. Run it on an idle machine: other load shows up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from dmpc.codec import CodecError, codec_names, make_codec
+from schemas.wire import plan_message_size
+
+
+def median_us(fn, calls: int) -> float:
+    """Returns the median wall time of fn() in microseconds after a warm-up."""
+    for _ in range(max(50, calls // 10)):
+        fn()
+    times = np.empty(calls)
+    for k in range(calls):
+        t = time.perf_counter()
+        fn()
+        times[k] = time.perf_counter() - t
+    return float(np.median(times) * 1e6)
+
+
+def plans(batch: int, horizon: int) -> np.ndarray:
+    t = np.linspace(0, 1, horizon)[None, :, None]
+    return 0.5 * np.cos(np.pi * t + np.arange(batch)[:, None, None] * 0.3 + np.array([0.0, 1.0]))
+
+
+def rows(names: list[str], calls: int) -> list[str]:
+    """Returns Markdown table rows, one per codec and horizon."""
+    out = ["| codec | H | latent | wire bytes (latent) | plan message bytes | encode us (B=1) | decode us (B=1) "
+           "| encode us/msg (B=7) | decode us/msg (B=7) |", "|---|---|---|---|---|---|---|---|---|"]
+    for name in names:
+        try:
+            codec = make_codec(name)
+        except CodecError as err:
+            out.append(f"| {name} | - | unavailable: {err} | | | | | | |")
+            continue
+        for horizon in (20, 25):
+            if not codec.supports(horizon):
+                continue
+            size = codec.latent_size(horizon)
+            dtype = np.dtype(codec.latent_dtype)
+            one, seven = plans(1, horizon), plans(7, horizon)
+            z1, z7 = codec.encode(one), codec.encode(seven)
+            enc1 = median_us(lambda c=codec, x=one: c.encode(x), calls)
+            dec1 = median_us(lambda c=codec, z=z1, h=horizon: c.decode(z, h), calls)
+            enc7 = median_us(lambda c=codec, x=seven: c.encode(x), calls) / 7
+            dec7 = median_us(lambda c=codec, z=z7, h=horizon: c.decode(z, h), calls) / 7
+            out.append(f"| {name} | {horizon} | {size} x {dtype.str} | {size * dtype.itemsize} "
+                       f"| {plan_message_size(name, size, dtype)} | {enc1:.1f} | {dec1:.1f} | {enc7:.1f} | {dec7:.1f} |")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench", description="codec timings and wire sizes as Markdown rows")
+    p.add_argument("--codecs", default=None, help="comma-separated (default: every registered codec)")
+    p.add_argument("--calls", type=int, default=2000)
+    args = p.parse_args(argv)
+    names = args.codecs.split(",") if args.codecs else codec_names()
+    print("\n".join(rows(names, args.calls)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,109 @@
+"""Closed-loop test of the codecs (paper section 5): final value function per codec, N and policy.
+
+    python -m services.codec_trainer.evaluate --codecs none,shred,lstm-fflh --agents 2,3,4 --seeds 20
+    python -m services.codec_trainer.evaluate --table          # Markdown tables from the stored runs
+
+Each run is `dmpc.closed_loop.simulate(test_scenario(N, seed), H = 20, p_bar = 3, 200 s, kinematic
+plant, ideal channel)`; results are appended to a JSON-lines file, one line per run, so an
+interrupted study resumes and several studies add up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path("build/codec_eval/results.jsonl")
+
+
+def run(job: tuple[str, int, int, str, float, int]) -> dict:
+    """Returns the summary of one closed-loop run (codec, N, seed, policy)."""
+    from dmpc.agent import SolverConfig
+    from dmpc.closed_loop import simulate
+    from dmpc.codec import make_codec
+    from dmpc.scenarios import test_scenario
+
+    codec_name, agents, seed, policy, duration_s, horizon = job
+    res = simulate(test_scenario(agents, seed), horizon=horizon, duration_s=duration_s,
+                   solver=SolverConfig(policy=policy), codec=make_codec(codec_name))
+    return {"codec": codec_name, "agents": agents, "seed": seed, "policy": policy, "duration_s": duration_s,
+            "horizon": horizon, "final_value": res.final_cost, "final_y_error_m": res.final_y_error_m,
+            "invalid": int(res.outcomes.invalid.sum()), "wall_s": round(res.wall_seconds, 2)}
+
+
+def _done(path: Path) -> set[tuple]:
+    if not path.exists():
+        return set()
+    keys = set()
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        keys.add((r["codec"], r["agents"], r["seed"], r["policy"], r["duration_s"], r["horizon"]))
+    return keys
+
+
+def study(codecs: list[str], agents: list[int], seeds: int, policies: list[str], duration_s: float, horizon: int,
+          workers: int, path: Path) -> None:
+    """Runs every missing (codec, N, seed, policy) combination and appends the results to `path`."""
+    done = _done(path)
+    jobs = [(c, n, s, p, duration_s, horizon) for s in range(seeds) for n in agents for c in codecs for p in policies]
+    jobs = [j for j in jobs if j not in done]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    with multiprocessing.get_context("fork").Pool(workers) as pool, path.open("a") as out:
+        for k, r in enumerate(pool.imap(run, jobs), 1):
+            out.write(json.dumps(r) + "\n")
+            out.flush()
+            print(f"evaluate: {k}/{len(jobs)} {r['codec']} N={r['agents']} seed={r['seed']} {r['policy']} "
+                  f"V={r['final_value']:.2e} ({time.perf_counter() - started:.0f} s)", file=sys.stderr, flush=True)
+
+
+def table(path: Path, policy: str = "sender-exact") -> str:
+    """Returns Markdown tables: mean / max / min final value function per codec and N, and per policy."""
+    rows = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        groups.setdefault((r["codec"], r["agents"], r["policy"]), []).append(r["final_value"])
+    lines = ["| codec | N | runs | mean | max | min |", "|---|---|---|---|---|---|"]
+    for (codec, n, pol), vals in sorted(groups.items()):
+        if pol != policy:
+            continue
+        v = np.asarray(vals)
+        lines.append(f"| {codec} | {n} | {len(v)} | {v.mean():.2e} | {v.max():.2e} | {v.min():.2e} |")
+    lines += ["", "| codec | N | policy | runs | mean | max | min | median |", "|---|---|---|---|---|---|---|---|"]
+    codecs_both = {c for (c, _, p) in groups if p == "consistent"}
+    for (codec, n, pol), vals in sorted(groups.items()):
+        if codec in codecs_both:
+            v = np.asarray(vals)
+            lines.append(f"| {codec} | {n} | {pol} | {len(v)} | {v.mean():.2e} | {v.max():.2e} | {v.min():.2e} "
+                         f"| {np.median(v):.2e} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--codecs", default="none,f32,f16,dct10,pca10,shred,ae,cell-lstm,lstmp,lstm-ffl,lstm-fflh")
+    p.add_argument("--agents", default="2,3,4")
+    p.add_argument("--seeds", type=int, default=20)
+    p.add_argument("--policies", default="sender-exact")
+    p.add_argument("--duration", type=float, default=200.0)
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--table", action="store_true", help="print the tables and exit")
+    args = p.parse_args(argv)
+    if args.table:
+        print(table(args.results))
+        return 0
+    study(args.codecs.split(","), [int(n) for n in args.agents.split(",")], args.seeds, args.policies.split(","),
+          args.duration, args.horizon, args.workers, args.results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

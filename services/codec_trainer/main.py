@@ -1,0 +1,234 @@
+"""The codec trainer's commands: `dmpc train ...`, `dmpc codecs`, `dmpc codec-server`.
+
+    dmpc train build --quick --out build/models-quick     # record, train, export, parity: about a minute
+    dmpc train build --out models                         # the shipped codecs (about an hour on 2 cores)
+    dmpc train export --out models                        # re-export ONNX from the last build's checkpoints
+    dmpc codecs --json                                    # what is installed
+    dmpc codec-server --swarm lab --listen tcp/0.0.0.0:7448
+
+Bad input prints one line on stderr and returns 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.codec_trainer.config import PAPER, BuildConfig, RecordConfig, TrainConfig
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+def _train_one(job: tuple) -> dict:
+    from services.codec_trainer.record import load
+    from services.codec_trainer.train import train_codec
+
+    name, data_path, box_upper, train_config, work = job
+    plans, fp, _ = load(Path(data_path))
+    return train_codec(name, plans, fp, box_upper, train_config, Path(work))
+
+
+def _recording(config: BuildConfig) -> Path:
+    from services.codec_trainer.record import record
+
+    path = config.work / "plans.npz"
+    meta = config.work / "plans.json"
+    if path.exists() and meta.exists() and json.loads(meta.read_text()).get("settings") == config.record.settings():
+        print(f"record: reusing {path}", file=sys.stderr)
+        return path
+    info = record(config.record, path)
+    meta.write_text(json.dumps({"settings": config.record.settings(), **info}, indent=2))
+    return path
+
+
+def build(config: BuildConfig) -> dict:
+    """Returns {codec: manifest} after recording, training, exporting and parity-checking every codec."""
+    from services.codec_trainer.record import load
+
+    started = time.perf_counter()
+    config.work.mkdir(parents=True, exist_ok=True)
+    data_path = _recording(config)
+    plans, fp, _ = load(data_path)
+    box_upper = [1.0, 1.0]  # the default input box; learned codecs see plans / box (dmpc.codec.normalise)
+    todo = []
+    for name in config.train.codecs:
+        done = config.work / "checkpoints" / f"{name}.json"
+        if done.exists() and json.loads(done.read_text()).get("data_fingerprint") == fp and not config.quick:
+            print(f"{name}: reusing checkpoint {done}", file=sys.stderr)
+            continue
+        todo.append((name, str(data_path), box_upper, config.train, str(config.work)))
+    # The slow LSTM-decoded codecs first, so the two workers finish together.
+    todo.sort(key=lambda j: j[0] in ("shred", "ae"))
+    if todo:
+        with multiprocessing.get_context("spawn").Pool(min(config.train.workers, len(todo))) as pool:
+            for rec in pool.imap_unordered(_train_one, todo):
+                print(f"train: {rec['arch']['name']} finished ({rec['validation_loss']:.3e})", file=sys.stderr, flush=True)
+    manifests = export_all(config, plans, fp, box_upper)
+    print(f"build: done in {time.perf_counter() - started:.0f} s -> {config.out}", file=sys.stderr)
+    return manifests
+
+
+def scaled(config: BuildConfig) -> dict:
+    """Returns what this build scaled down from the paper (stored in every manifest)."""
+    r, t = config.record, config.train
+    return {"paper": PAPER, "quick": config.quick, "recording": r.settings(),
+            "samples_main": t.samples_main, "samples_per_extra_horizon": t.samples_per_extra_horizon,
+            "search": {"trials": t.trials, "trial_epochs": t.trial_epochs, "search_samples": t.search_samples,
+                       "seconds": t.search_seconds},
+            "final": {"max_epochs": t.max_epochs, "patience": t.patience, "seconds": t.train_seconds}}
+
+
+def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]) -> dict:
+    """Returns {codec: manifest} exported from <work>/checkpoints into config.out, plus pca10."""
+    import torch
+
+    from services.codec_trainer.export import export, export_pca
+    from services.codec_trainer.models import Arch, Codec
+    from services.codec_trainer.train import codec_data, held_out
+
+    manifests = {}
+    for name in config.train.codecs:
+        ck = config.work / "checkpoints"
+        if not (ck / f"{name}.json").exists():
+            print(f"export: {name} has no checkpoint, skipped", file=sys.stderr)
+            continue
+        rec = json.loads((ck / f"{name}.json").read_text())
+        model = Codec(Arch(**rec["arch"]))
+        model.load_state_dict(torch.load(ck / f"{name}.pt", weights_only=True))
+        rec["training"] = {**rec["training"], "scaled": scaled(config)}
+        m = export(model, config.out / name, rec, held_out(name, plans, box_upper, config.train),
+                   config.train.max_horizon, config.train.min_horizon)
+        print(f"export: {name} val {m['validation_loss']:.3e} parity {m['parity_max_abs']:.1e}", file=sys.stderr)
+        manifests[name] = m
+    data = codec_data("shred", plans, box_upper, config.train)
+    m = export_pca(data.train[20], config.out / "pca10",
+                   {"box_upper": box_upper, "data_fingerprint": fp, "val_plans": data.val[20].astype(np.float64)})
+    print(f"export: pca10 val {m['validation_loss']:.3e}", file=sys.stderr)
+    manifests["pca10"] = m
+    return manifests
+
+
+def _build_config(args) -> BuildConfig:
+    out, work = Path(args.out), Path(args.work) if args.work else None
+    if args.quick:
+        config = BuildConfig.quick_config(out, work or Path("build/codec_trainer-quick"))
+    else:
+        config = BuildConfig(out=out, work=work or Path("build/codec_trainer"))
+    changes: dict = {}
+    if args.codecs:
+        changes["codecs"] = tuple(args.codecs.split(","))
+    for flag in ("max_horizon", "search_seconds", "train_seconds", "trials"):
+        if getattr(args, flag, None):
+            changes[flag] = getattr(args, flag)
+    if changes:
+        config = config.model_copy(update={"train": TrainConfig(**{**config.train.model_dump(), **changes})})
+    return config
+
+
+def train_cli(argv: list[str]) -> int:
+    """Returns the exit code of `dmpc train build|export|record`."""
+    p = _Parser(prog="dmpc train", description="record data, train and export codecs")
+    sub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
+    for action, text in (("build", "the whole pipeline"), ("export", "re-export ONNX from checkpoints")):
+        s = sub.add_parser(action, help=text)
+        s.add_argument("--out", default="models", help="folder for the bundles")
+        s.add_argument("--work", default=None, help="recording, checkpoints, optuna (default build/codec_trainer[-quick])")
+        s.add_argument("--quick", action="store_true", help="the CI variant: a few scenarios and epochs")
+        s.add_argument("--codecs", default=None, help="comma-separated subset of the six learned codecs")
+        s.add_argument("--max-horizon", type=int, default=None, help="unroll the LSTM decoders to this H (default 25)")
+        s.add_argument("--search-seconds", type=float, default=None, help="Optuna time box per codec")
+        s.add_argument("--train-seconds", type=float, default=None, help="final training time box per codec")
+        s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
+    r = sub.add_parser("record", help="only record the training data")
+    r.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main)
+    r.add_argument("--out", default="build/codec_trainer/plans.npz")
+    try:
+        args = p.parse_args(argv)
+        if args.action == "record":
+            from services.codec_trainer.record import record
+
+            record(RecordConfig(scenarios_main=args.scenarios), Path(args.out))
+            return 0
+        config = _build_config(args)
+    except (_UsageError, ValueError) as err:
+        print(str(err).splitlines()[0], file=sys.stderr)
+        return 2
+    if args.action == "build":
+        build(config)
+    else:
+        from services.codec_trainer.record import load
+
+        path = config.work / "plans.npz"
+        if not path.exists():
+            print(f"dmpc train export: no recording at {path}; run `dmpc train build` first", file=sys.stderr)
+            return 2
+        plans, fp, _ = load(path)
+        export_all(config, plans, fp, [1.0, 1.0])
+    return 0
+
+
+def codecs_cli(argv: list[str]) -> int:
+    """Returns the exit code of `dmpc codecs [--json] [--models DIR]`: lists every codec and its state."""
+    p = _Parser(prog="dmpc codecs", description="list installed codecs")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
+    try:
+        args = p.parse_args(argv)
+    except _UsageError as err:
+        print(str(err), file=sys.stderr)
+        return 2
+    from dmpc.codec import CodecError, codec_names, make_codec
+
+    rows = []
+    for name in codec_names():
+        row: dict = {"name": name}
+        try:
+            codec = make_codec(name, models_dir=Path(args.models) if args.models else None)
+            ok = [k for k in range(1, 129) if codec.supports(k)]
+            h = 20 if 20 in ok else ok[0]
+            row.update(status="ok", latent_size_h20=codec.latent_size(h), latent_dtype=codec.latent_dtype.str,
+                       wire_bytes_h20=codec.latent_size(h) * codec.latent_dtype.itemsize, horizons=[ok[0], ok[-1]])
+            manifest = getattr(codec, "manifest", None)
+            if manifest:
+                row["validation_loss"] = manifest.get("validation_loss")
+        except CodecError as err:
+            row.update(status="unavailable", error=str(err))
+        rows.append(row)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            if r["status"] == "ok":
+                lo, hi = r["horizons"]
+                val = f" val MSE {r['validation_loss']:.2e}" if r.get("validation_loss") is not None else ""
+                print(f"{r['name']:10s} latent {r['latent_size_h20']:3d} x {r['latent_dtype']} = {r['wire_bytes_h20']:4d} B"
+                      f" at H=20, H {lo}..{hi}{val}")
+            else:
+                print(f"{r['name']:10s} unavailable: {r['error']}")
+    return 0
+
+
+def serve_cli(argv: list[str]) -> int:
+    """Returns the exit code of `dmpc codec-server`: serves bundles until interrupted."""
+    from services.codec_trainer.config import ServeConfig
+    from services.codec_trainer.serve import main
+    from services.settings import run_cli
+
+    return run_cli(ServeConfig, main, argv, "dmpc codec-server")
+
+
+if __name__ == "__main__":
+    raise SystemExit(train_cli(sys.argv[1:]))

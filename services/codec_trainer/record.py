@@ -1,0 +1,110 @@
+"""Record the training data of the paper's section 4: agent 0's candidates u^[p](.|t), p = 0..p_bar.
+
+    python -m services.codec_trainer.record --scenarios 8 --out build/codec_trainer/plans.npz
+
+N = 2 training scenarios (start centre in [-10, 10) m, goal at the origin, 50 s) run through the
+core's closed loop; H = 20 for the main set and H = 21..25 on a random subset of the same scenarios.
+The result is one compressed .npz (no pickle): `h<H>` float32 (S, H, 2) plans in physical units,
+`seeds_h<H>` and `fingerprint` (sha256 of the arrays and the recording settings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.codec_trainer.config import RecordConfig
+
+
+def record_scenario(task: tuple[int, int, float, int]) -> tuple[int, int, np.ndarray]:
+    """Returns (seed, H, plans (T * (p_bar + 1), H, 2) float32) of one training scenario."""
+    from dmpc.agent import SolverConfig
+    from dmpc.closed_loop import simulate
+    from dmpc.scenarios import training_scenario
+
+    seed, horizon, duration_s, iterations = task
+    plans: list[np.ndarray] = []
+    simulate(training_scenario(seed), horizon=horizon, duration_s=duration_s,
+             solver=SolverConfig(iterations_per_step=iterations), record=lambda t, p, plan: plans.append(plan))
+    return seed, horizon, np.asarray(plans, dtype=np.float32)
+
+
+def tasks(config: RecordConfig) -> list[tuple[int, int, float, int]]:
+    """Returns the (seed, H, duration, p_bar) jobs: the main set, then the extra-horizon subsets."""
+    main = [(s, config.main_horizon, config.duration_s, config.iterations) for s in range(config.scenarios_main)]
+    rng = np.random.default_rng(config.seed)
+    extra = []
+    for horizon in config.extra_horizons:
+        k = min(config.scenarios_per_extra_horizon, config.scenarios_main)
+        for s in sorted(rng.choice(config.scenarios_main, size=k, replace=False).tolist()):
+            extra.append((int(s), horizon, config.duration_s, config.iterations))
+    # Longest first keeps both workers busy until the end.
+    return sorted(extra, key=lambda t: -t[1]) + main
+
+
+def fingerprint(arrays: dict[str, np.ndarray], settings: dict) -> str:
+    """Returns the sha256 of the arrays (name, dtype, shape, bytes) and the recording settings."""
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def record(config: RecordConfig, out: Path, log=sys.stderr) -> dict:
+    """Returns {"path", "fingerprint", "counts"} after writing the recording to `out` (.npz)."""
+    jobs = tasks(config)
+    started = time.perf_counter()
+    results: dict[int, list[tuple[int, np.ndarray]]] = {}
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(config.workers) as pool:
+        for k, (seed, horizon, plans) in enumerate(pool.imap_unordered(record_scenario, jobs), 1):
+            results.setdefault(horizon, []).append((seed, plans))
+            if k % max(1, len(jobs) // 20) == 0 or k == len(jobs):
+                elapsed = time.perf_counter() - started
+                print(f"record: {k}/{len(jobs)} scenarios, {elapsed:.0f} s, eta {elapsed / k * (len(jobs) - k):.0f} s",
+                      file=log, flush=True)
+    arrays: dict[str, np.ndarray] = {}
+    for horizon, runs in sorted(results.items()):
+        runs.sort(key=lambda r: r[0])
+        arrays[f"h{horizon}"] = np.concatenate([p for _, p in runs])
+        arrays[f"seeds_h{horizon}"] = np.repeat([s for s, _ in runs], [len(p) for _, p in runs]).astype(np.int64)
+    settings = config.settings()
+    fp = fingerprint(arrays, settings)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, fingerprint=np.array(fp), settings=np.array(json.dumps(settings)), **arrays)
+    counts = {k: int(len(v)) for k, v in arrays.items() if k.startswith("h")}
+    print(f"record: wrote {out} {counts} fingerprint {fp[:12]} in {time.perf_counter() - started:.0f} s", file=log)
+    return {"path": str(out), "fingerprint": fp, "counts": counts}
+
+
+def load(path: Path) -> tuple[dict[int, np.ndarray], str, dict]:
+    """Returns ({H: plans (S, H, 2)}, fingerprint, settings) of a recording; checks the fingerprint."""
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files if k.startswith(("h", "seeds_h"))}
+        fp, settings = str(f["fingerprint"]), json.loads(str(f["settings"]))
+    if fingerprint(arrays, settings) != fp:
+        raise ValueError(f"{path}: fingerprint does not match its arrays")
+    return {int(k[1:]): v for k, v in arrays.items() if k.startswith("h")}, fp, settings
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="record", description="record codec training data")
+    p.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main)
+    p.add_argument("--extra", type=int, default=RecordConfig().scenarios_per_extra_horizon)
+    p.add_argument("--out", type=Path, default=Path("build/codec_trainer/plans.npz"))
+    args = p.parse_args(argv)
+    record(RecordConfig(scenarios_main=args.scenarios, scenarios_per_extra_horizon=args.extra), args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,240 @@
+"""Train one codec: Adam, MSE, ReduceLROnPlateau(0.1, 5), early stopping, 90/10 split, Optuna search.
+
+    dmpc train build --quick --out build/models-quick     # runs record -> this -> export
+
+Data are normalised by the input box (the one definition in `dmpc.codec.normalise`). Variable-horizon
+codecs train on H = 20 and H = 21..25 together, one horizon per batch; fixed-horizon ones (shred, ae)
+on H = 20 only. The Optuna study lives in SQLite (`<work>/optuna/<codec>.db`), so an interrupted
+search resumes where it stopped; the search and the final training are both time-boxed.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import optuna
+import torch
+
+from services.codec_trainer.config import TrainConfig
+from services.codec_trainer.models import FIXED_HORIZON, Arch, Codec
+
+Split = dict[int, np.ndarray]
+
+# The paper's best settings (Table "Hyperparameter settings"), tried first in every search.
+PAPER_BEST = {
+    "shred": {"layers": 2, "activation": "tanh", "inner": 25, "outer": 35, "batch": 1024, "lr": 1e-3},
+    "cell-lstm": {"layers": 2, "batch": 256, "lr": 1e-3},
+    "lstmp": {"layers": 2, "batch": 256, "lr": 1e-3},
+    "lstm-ffl": {"layers": 2, "activation": "tanh", "batch": 256, "lr": 1e-3},
+    "lstm-fflh": {"layers": 2, "activation": "tanh", "batch": 256, "lr": 1e-3},
+    "ae": {"activation": "tanh", "inner": 25, "outer": 35, "batch": 256, "lr": 1e-3},
+}
+
+
+@dataclass
+class Data:
+    """Normalised plans split 90/10: {H: (S, H, 2) float32}."""
+
+    train: Split
+    val: Split
+
+    def size(self) -> int:
+        return sum(len(v) for v in self.train.values())
+
+
+def split_data(plans: dict[int, np.ndarray], box_upper: np.ndarray, horizons: list[int], per_horizon: dict[int, int],
+               seed: int) -> Data:
+    """Returns the subsampled, normalised 90/10 split of the recorded plans for these horizons."""
+    rng = np.random.default_rng(seed)
+    train, val = {}, {}
+    for h in horizons:
+        x = plans[h]
+        idx = rng.permutation(len(x))[: per_horizon[h]]
+        x = (x[idx] / box_upper).astype(np.float32)
+        cut = max(1, int(round(0.9 * len(x))))
+        train[h], val[h] = x[:cut], x[cut:] if len(x) > cut else x[-1:]
+    return Data(train, val)
+
+
+def subsample(split: Split, total: int, seed: int) -> Split:
+    """Returns at most `total` sequences, keeping the horizons' proportions."""
+    n = sum(len(v) for v in split.values())
+    if n <= total:
+        return split
+    rng = np.random.default_rng(seed)
+    return {h: v[rng.permutation(len(v))[: max(1, total * len(v) // n)]] for h, v in split.items()}
+
+
+def _batches(split: Split, batch: int, rng: np.random.Generator) -> list[torch.Tensor]:
+    out = []
+    for v in split.values():
+        t = torch.from_numpy(v[rng.permutation(len(v))])
+        out.extend(t[k:k + batch] for k in range(0, len(t), batch))
+    return [out[k] for k in rng.permutation(len(out))]
+
+
+def evaluate(model: Codec, split: Split, batch: int = 4096) -> float:
+    """Returns the mean squared error over all sequences of a split (normalised units)."""
+    model.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for v in split.values():
+            t = torch.from_numpy(v)
+            for k in range(0, len(t), batch):
+                x = t[k:k + batch]
+                total += float(torch.sum((model(x) - x) ** 2))
+                count += x.numel()
+    return total / max(count, 1)
+
+
+def fit(model: Codec, data: Data, lr: float, batch: int, max_epochs: int, patience: int, seconds: float, seed: int,
+        label: str, log=sys.stderr, report=None) -> dict:
+    """Returns {"validation_loss", "epochs", "stopped"}; trains `model` in place and restores its best weights."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.1, patience=5)
+    best, best_state, since, started = math.inf, copy.deepcopy(model.state_dict()), 0, time.perf_counter()
+    stopped, epoch = "max_epochs", 0
+    for epoch in range(1, max_epochs + 1):
+        model.train()
+        for x in _batches(data.train, batch, rng):
+            opt.zero_grad()
+            loss = torch.mean((model(x) - x) ** 2)
+            loss.backward()
+            opt.step()
+        val = evaluate(model, data.val)
+        sched.step(val)
+        if val < best:
+            best, best_state, since = val, copy.deepcopy(model.state_dict()), 0
+        else:
+            since += 1
+        elapsed = time.perf_counter() - started
+        print(f"{label}: epoch {epoch} val {val:.3e} best {best:.3e} lr {opt.param_groups[0]['lr']:.0e} {elapsed:.0f} s",
+              file=log, flush=True)
+        if report is not None:
+            report(val, epoch)
+        if since >= patience:
+            stopped = "early_stopping"
+            break
+        if elapsed > seconds:
+            stopped = "time_box"
+            break
+    model.load_state_dict(best_state)
+    return {"validation_loss": best, "epochs": epoch, "stopped": stopped}
+
+
+def arch_from(name: str, params: dict) -> Arch:
+    """Returns the architecture of a parameter set (fixed-horizon codecs are trained for H = 20)."""
+    keys = {"layers", "activation", "inner", "outer"}
+    return Arch(name, **{k: v for k, v in params.items() if k in keys})
+
+
+def suggest(trial: optuna.Trial, name: str) -> dict:
+    """Returns one point of the paper's grid for this codec."""
+    p: dict = {"lr": trial.suggest_categorical("lr", [1e-3, 1e-2]),
+               "batch": trial.suggest_categorical("batch", [256, 512, 1024])}
+    if name not in ("ae",):
+        p["layers"] = trial.suggest_int("layers", 1, 3)
+    if name in ("shred", "ae"):
+        p["activation"] = trial.suggest_categorical("activation", ["tanh", "relu", "leaky_relu"])
+        p["inner"] = trial.suggest_categorical("inner", [25, 23, 20, 18, 15])
+        p["outer"] = trial.suggest_categorical("outer", [35, 33, 30, 28, 26])
+    elif name in ("lstm-ffl", "lstm-fflh"):
+        p["activation"] = trial.suggest_categorical("activation", ["tanh", "relu"])
+    return p
+
+
+def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stderr) -> dict:
+    """Returns the best parameters of a time-boxed, resumable Optuna search (the paper's best tried first)."""
+    (work / "optuna").mkdir(parents=True, exist_ok=True)
+    storage = f"sqlite:///{(work / 'optuna' / f'{name}.db').resolve()}"
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(study_name=name, storage=storage, direction="minimize", load_if_exists=True,
+                                sampler=optuna.samplers.TPESampler(seed=config.seed),
+                                pruner=optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=1))
+    small = Data(subsample(data.train, config.search_samples, config.seed), subsample(data.val, config.search_samples // 9,
+                                                                                       config.seed))
+    if not study.trials:
+        study.enqueue_trial(PAPER_BEST[name])
+    done = len([t for t in study.trials if t.state.is_finished()])
+
+    def objective(trial: optuna.Trial) -> float:
+        params = suggest(trial, name)
+        model = Codec(arch_from(name, params))
+
+        def report(val: float, epoch: int) -> None:
+            trial.report(val, epoch)
+            if trial.should_prune():
+                raise optuna.TrialPruned()
+
+        res = fit(model, small, params["lr"], params["batch"], config.trial_epochs, config.patience,
+                  config.search_seconds / 3, config.seed, f"{name} trial {trial.number}", log, report)
+        return res["validation_loss"]
+
+    remaining = max(0, config.trials - done)
+    if remaining:
+        study.optimize(objective, n_trials=remaining, timeout=config.search_seconds, catch=(RuntimeError,))
+    finished = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not finished:
+        return dict(PAPER_BEST[name])
+    best = study.best_trial
+    print(f"{name}: search best {best.value:.3e} with {best.params} after {len(study.trials)} trials", file=log, flush=True)
+    return {**best.params, "search_trials": len(study.trials), "search_best": best.value}
+
+
+def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_upper: list[float], config: TrainConfig,
+                work: Path) -> dict:
+    """Returns the training record of one codec; its best weights go to <work>/checkpoints/<name>.pt."""
+    torch.set_num_threads(1)
+    log = sys.stderr
+    horizons = horizons_for(name, plans)
+    data = codec_data(name, plans, box_upper, config)
+    started = time.perf_counter()
+    params = search(name, data, config, work, log)
+    arch = arch_from(name, params)
+    model = Codec(arch)
+    res = fit(model, data, params["lr"], params["batch"], config.max_epochs, config.patience, config.train_seconds,
+              config.seed, f"{name} final", log)
+    (work / "checkpoints").mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), work / "checkpoints" / f"{name}.pt")  # intermediate artefact, never shipped
+    record = {
+        "arch": arch.to_dict(), "validation_loss": res["validation_loss"], "horizons": horizons,
+        "data_fingerprint": fingerprint, "box_upper": list(box_upper),
+        "training": {**res, "lr": params["lr"], "batch": params["batch"],
+                     "search_trials": params.get("search_trials", 0), "search_best": params.get("search_best"),
+                     "train_sequences": {str(h): len(v) for h, v in data.train.items()},
+                     "val_sequences": {str(h): len(v) for h, v in data.val.items()},
+                     "max_epochs": config.max_epochs, "trial_epochs": config.trial_epochs,
+                     "search_seconds": config.search_seconds, "train_seconds": config.train_seconds,
+                     "seconds": round(time.perf_counter() - started, 1)},
+    }
+    (work / "checkpoints" / f"{name}.json").write_text(json.dumps(record, indent=2))
+    print(f"{name}: done, validation MSE {res['validation_loss']:.3e} ({res['stopped']} after {res['epochs']} epochs)",
+          file=log, flush=True)
+    return record
+
+
+def horizons_for(name: str, plans: dict[int, np.ndarray]) -> list[int]:
+    """Returns the horizons a codec trains on: H = 20 for fixed-horizon codecs, all recorded ones otherwise."""
+    return [20] if name in FIXED_HORIZON else sorted(plans)
+
+
+def codec_data(name: str, plans: dict[int, np.ndarray], box_upper: list[float], config: TrainConfig) -> Data:
+    """Returns the 90/10 split one codec trains on (deterministic in the config's seed)."""
+    horizons = horizons_for(name, plans)
+    per = {h: config.samples_main if h == 20 else config.samples_per_extra_horizon for h in horizons}
+    return split_data(plans, np.asarray(box_upper, np.float32), horizons, per, config.seed)
+
+
+def held_out(name: str, plans: dict[int, np.ndarray], box_upper: list[float], config: TrainConfig,
+             count: int = 256) -> dict[int, np.ndarray]:
+    """Returns up to `count` normalised validation sequences per horizon (never trained on), for parity."""
+    return {h: v[:count] for h, v in codec_data(name, plans, box_upper, config).val.items()}

@@ -1,0 +1,1 @@
+"""The metrics service: `dmpc metrics` or `python -m services.metrics` (see main.py)."""

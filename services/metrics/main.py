@@ -1,0 +1,175 @@
+"""The metrics service: swarm-wide Prometheus metrics, and the run record of every run as it goes.
+
+    dmpc metrics --out runs/swarm --metrics-port 9100 --connect tcp/127.0.0.1:7447
+    python -m services.metrics --help
+
+Subscribes to `run`, `stats/*` and the liveliness tokens `alive/**`. Each run's record goes to
+<out>/<run_id>/ (or <out>/ with --flat): see services/metrics/record.py. Malformed messages are
+counted (`dmpc_swarm_invalid_messages_total`) and dropped.
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import sys
+import threading
+import time
+
+import zenoh
+from prometheus_client import Counter, Gauge, start_http_server
+
+from schemas import keys, wire
+from schemas.messages import AgentStats, RunControl, StepRecord
+from services.metrics.config import MetricsConfig
+from services.metrics.record import RunRecord
+from services.settings import run_cli, setup_logging, zenoh_config
+
+STATS_GRACE_S = 1.0  # after the stop message, wait this long for the agents' last statistics
+
+SWARM_INFO_RECEIVED = Gauge("dmpc_swarm_info_received_ratio", "Plans used in time / plans expected, all agents")
+SWARM_VALUE_FUNCTION = Gauge("dmpc_swarm_value_function", "Value function of the last step (agent 0's)")
+SWARM_TIME_STEP = Gauge("dmpc_swarm_time_step", "Last time step t the simulator applied")
+SWARM_AGENTS_ALIVE = Gauge("dmpc_swarm_agents_alive", "Agents with a liveliness token")
+SWARM_INVALID = Counter("dmpc_swarm_invalid_messages_total", "Malformed messages dropped", ["key"])
+SWARM_RUNS = Counter("dmpc_swarm_runs_total", "Runs recorded, by how they ended", ["reason"])
+
+
+class MetricsNode:
+    """Collects one swarm's statistics from a Zenoh session; `serve()` records runs until stopped."""
+
+    def __init__(self, config: MetricsConfig, session: zenoh.Session, log):
+        self.config, self.session, self.log = config, session, log
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.stopping = threading.Event()
+        self.alive: set[str] = set()
+        self.record: RunRecord | None = None
+        self.last_t = -1
+        self.run_over = False
+        swarm = config.swarm
+        self.subs = [
+            session.declare_subscriber(keys.run_key(swarm), self._on_run),
+            session.declare_subscriber(keys.stats_key(swarm), self._on_stats),
+            session.liveliness().declare_subscriber(keys.alive_key(swarm, "agent"), self._on_alive, history=True),
+        ]
+
+    def _on_run(self, sample: zenoh.Sample) -> None:
+        try:
+            self.events.put(("run", wire.decode(sample.payload.to_bytes(), RunControl)))
+        except wire.WireError:
+            SWARM_INVALID.labels("run").inc()
+
+    def _on_stats(self, sample: zenoh.Sample) -> None:
+        who = keys.last_segment(str(sample.key_expr))
+        try:
+            if who == "simulator":
+                self.events.put(("step", wire.decode(sample.payload.to_bytes(), StepRecord)))
+                return
+            msg = wire.decode(sample.payload.to_bytes(), AgentStats)
+            if str(msg.agent) != who:
+                raise wire.WireError(f"agent id {msg.agent} does not match key {sample.key_expr}")
+            self.events.put(("stats", msg))
+        except wire.WireError:
+            SWARM_INVALID.labels("stats").inc()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        ident = keys.last_segment(str(sample.key_expr))
+        self.events.put(("alive", ident, sample.kind == zenoh.SampleKind.PUT))
+
+    def _handle(self, event: tuple) -> RunControl | None:
+        """Handles one event; returns the stop message if it ended the current run."""
+        kind, rec = event[0], self.record
+        if kind == "alive":
+            _, ident, up = event
+            if up:
+                self.alive.add(ident)
+                if rec:
+                    rec.event("agent_alive", agent=int(ident) if ident.isdigit() else ident, t=self.last_t)
+            elif ident in self.alive:
+                self.alive.discard(ident)
+                if rec and not self.run_over:  # agents leave after the stop message: that is no loss
+                    rec.event("agent_lost", agent=int(ident) if ident.isdigit() else ident, t=self.last_t)
+                    self.log.warning("agent %s lost at step %d", ident, self.last_t)
+            SWARM_AGENTS_ALIVE.set(len(self.alive))
+        elif kind == "run":
+            msg: RunControl = event[1]
+            if msg.command == "start" and (rec is None or rec.start.run_id != msg.run_id):
+                if rec:
+                    self._finish(None)
+                folder = self.config.out if self.config.flat else self.config.out / msg.run_id
+                self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
+                self.log.info("recording run %s into %s", msg.run_id, folder)
+            elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id:
+                self.run_over = True
+                return msg
+        elif kind == "step" and rec and event[1].run_id == rec.start.run_id:
+            step: StepRecord = event[1]
+            rec.step(step)
+            self.last_t = step.t
+            SWARM_TIME_STEP.set(step.t)
+            SWARM_VALUE_FUNCTION.set(rec.value_of(step))
+        elif kind == "stats" and rec:
+            rec.agent_stats(event[1])
+            expected = sum(s.expected for s in rec.latest.values())
+            in_time = sum(s.in_time for s in rec.latest.values())
+            SWARM_INFO_RECEIVED.set(in_time / expected if expected else 1.0)
+        return None
+
+    def _finish(self, stop: RunControl | None) -> dict:
+        summary = self.record.finish(stop)
+        SWARM_RUNS.labels(stop.reason if stop else "unfinished").inc()
+        self.log.info("run %s recorded: %d steps, info received %.3f", summary["run_id"], summary["steps"],
+                      summary["info_received"])
+        self.record = None
+        return summary
+
+    def serve(self) -> int:
+        """Records runs until `runs` are done or the process is stopped; returns the exit code."""
+        done = 0
+        stop_at: float | None = None
+        stop_msg: RunControl | None = None
+        while not self.stopping.is_set():
+            try:
+                event = self.events.get(timeout=0.1)
+                ended = self._handle(event)
+                if ended is not None:
+                    stop_msg, stop_at = ended, time.monotonic() + STATS_GRACE_S
+            except queue.Empty:
+                pass
+            if stop_at is not None and time.monotonic() >= stop_at and self.record:
+                self._finish(stop_msg)
+                stop_at, stop_msg = None, None
+                done += 1
+                if self.config.runs and done >= self.config.runs:
+                    return 0
+        if self.record:  # stopped in the middle of a run: keep what we have
+            self._finish(stop_msg)
+        return 0
+
+
+def main(config: MetricsConfig) -> int:
+    """Runs the metrics service; returns the exit code."""
+    log = setup_logging(config, "metrics")
+    if config.metrics_port:
+        start_http_server(config.metrics_port, addr=config.metrics_host)
+    with zenoh.open(zenoh_config(config)) as session:
+        node = MetricsNode(config, session, log)
+        signal.signal(signal.SIGTERM, lambda *_: node.stopping.set())
+        token = session.liveliness().declare_token(keys.alive_key(config.swarm, "metrics", 0))
+        try:
+            return node.serve()
+        except KeyboardInterrupt:
+            if node.record:
+                node._finish(None)
+            return 130
+        finally:
+            token.undeclare()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """`dmpc metrics ...`: returns the exit code."""
+    return run_cli(MetricsConfig, main, argv, "dmpc metrics")
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,127 @@
+"""The run record the metrics service writes as a swarm runs: record.jsonl, trajectory.csv, summary.json.
+
+    python -m services.metrics --out runs/swarm --flat      # writes into runs/swarm/
+
+record.jsonl has one JSON object per line, flushed as it is written, so a crash loses at most the
+last step: `start` (the run message), `step` (the simulator's step plus every agent's statistics of
+that step), `event` (an agent vanished or came back), `summary` (the last line, the same object as
+summary.json). trajectory.csv has the header and number format of `dmpc simulate`'s run folders.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from dmpc.closed_loop import Outcomes, SimulationResult
+from dmpc.formation import DT_S
+from dmpc.scenarios import Scenario
+from schemas.messages import AgentStats, RunControl, StepRecord
+from services.runs import TRAJECTORY_HEADER, summary_dict
+
+
+class RunRecord:
+    """One run's files in `folder`; feed it the run's messages in arrival order."""
+
+    def __init__(self, folder: Path, start: RunControl):
+        self.folder, self.start = folder, start
+        folder.mkdir(parents=True, exist_ok=True)
+        n = start.scenario.initial.shape[0]
+        self.agents = n
+        self.record: IO[str] = open(folder / "record.jsonl", "w")
+        self.trajectory: IO[str] = open(folder / "trajectory.csv", "w")
+        self.trajectory.write(",".join(TRAJECTORY_HEADER) + "\n")
+        self.trajectory.flush()
+        self.steps: list[StepRecord] = []
+        self.latest: dict[int, AgentStats] = {}  # agent -> newest statistics
+        self.by_step: dict[int, dict[int, AgentStats]] = {}
+        self.events: list[dict] = []
+        self.pending: StepRecord | None = None  # written when the next step comes (its agent stats may lag)
+        self._line({"type": "start", **start.model_dump(mode="json")})
+
+    def _line(self, obj: dict) -> None:
+        self.record.write(json.dumps(obj) + "\n")
+        self.record.flush()
+
+    def agent_stats(self, stats: AgentStats) -> None:
+        old = self.latest.get(stats.agent)
+        if old is None or stats.t >= old.t:
+            self.latest[stats.agent] = stats
+        self.by_step.setdefault(stats.t, {})[stats.agent] = stats
+
+    def step(self, record: StepRecord) -> None:
+        if self.pending is not None:
+            self._write_step(self.pending)
+        self.pending = record
+        self.steps.append(record)
+        value = self.value_of(record)
+        for i in range(self.agents):
+            numbers = (*record.poses[i], *record.inputs[i], value)
+            self.trajectory.write(",".join([str(record.t), f"{record.t * DT_S:.2f}", str(i),
+                                            *(f"{x:.17g}" for x in numbers)]) + "\n")
+        self.trajectory.flush()
+
+    def value_of(self, record: StepRecord) -> float:
+        # The value function of the step as `dmpc simulate` logs it: agent 0's, else the first one reported.
+        reported = [i for i in range(self.agents) if i not in record.missing]
+        return float(record.values[reported[0]]) if reported else float("nan")
+
+    def _write_step(self, record: StepRecord) -> None:
+        stats = self.by_step.pop(record.t, {})
+        self._line({"type": "step", "t": record.t, "time_s": record.time_s, "missing": record.missing,
+                    "value_function": self.value_of(record),
+                    "agents": {str(i): s.model_dump(mode="json", exclude={"kind"}) for i, s in sorted(stats.items())}})
+
+    def event(self, what: str, **details) -> None:
+        entry = {"type": "event", "event": what, **details}
+        self.events.append(entry)
+        self._line(entry)
+
+    def finish(self, stop: RunControl | None) -> dict:
+        """Writes the last step, the summary line and summary.json; returns the summary."""
+        if self.pending is not None:
+            self._write_step(self.pending)
+            self.pending = None
+        summary = self.summary(stop)
+        self._line({"type": "summary", **summary})
+        (self.folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        self.record.close()
+        self.trajectory.close()
+        return summary
+
+    def summary(self, stop: RunControl | None) -> dict:
+        """Returns the summary object with the keys of `dmpc simulate` plus what happened in the swarm."""
+        start, n = self.start, self.agents
+        sc = start.scenario
+        scenario = Scenario(np.array(sc.initial), np.array(sc.goal), np.array(sc.formation))
+        outcomes = Outcomes.zeros(n)
+        for i, s in self.latest.items():
+            outcomes.expected[i], outcomes.in_time[i] = s.expected, s.in_time
+            outcomes.late[i], outcomes.invalid[i] = s.late, s.invalid
+        outcomes.republished = sum(s.republished for s in self.latest.values())
+        poses = np.array([r.poses for r in self.steps]).reshape(-1, n, 3)
+        inputs = np.array([r.inputs for r in self.steps]).reshape(-1, n, 2)
+        values = np.array([self.value_of(r) for r in self.steps])
+        if stop is not None and stop.final_poses is not None:
+            final = np.array(stop.final_poses)
+        else:
+            final = poses[-1] if len(poses) else np.array(sc.initial)
+        ended = max((s.sent_s for s in self.latest.values()), default=start.started_s)
+        wall = max(ended - start.started_s, 0.0)
+        result = SimulationResult(scenario, start.horizon, start.iterations, start.codec, poses, inputs, values,
+                                  final, outcomes, wall)
+        plan_bytes = max((s.plan_bytes for s in self.latest.values()), default=None)
+        return summary_dict(result, {
+            "plan_bytes": plan_bytes, "mode": start.mode, "run_id": start.run_id,
+            "steps_planned": start.steps, "reason": stop.reason if stop else "no stop message (simulator gone)",
+            "lost_agents": stop.lost if stop else sorted({e["agent"] for e in self.events
+                                                          if e["event"] == "agent_lost"}),
+            "late_per_agent": [int(x) for x in outcomes.late],
+            "stale_per_agent": [self.latest[i].stale if i in self.latest else 0 for i in range(n)],
+            "invalid_per_agent": [int(x) for x in outcomes.invalid],
+            "invalid_other_per_agent": [self.latest[i].invalid_other if i in self.latest else 0 for i in range(n)],
+            "events": self.events,
+        })

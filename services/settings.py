@@ -1,0 +1,145 @@
+"""Typed service settings from CLI flags and DMPC_* environment variables, and the Zenoh session they open.
+
+    dmpc agent --help        # every service's flags are generated from its settings class
+
+One pydantic-settings class per service (`services/<name>/config.py`) derives from
+`ConnectionSettings`. Flags are the field names in kebab case (`agent_id` -> `--agent-id`),
+environment variables the upper-case names with prefix DMPC_ (`DMPC_AGENT_ID`); a flag beats the
+environment, which beats the default. Lists (`--connect`, `DMPC_CONNECT`) are comma-separated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import types
+import typing
+from typing import Annotated, Literal, TypeVar
+
+import zenoh
+from pydantic import Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from schemas.keys import check_name
+
+S = TypeVar("S", bound="ConnectionSettings")
+Endpoints = Annotated[list[str], NoDecode]
+
+
+class SettingsError(Exception):
+    """Invalid configuration: reported as one line, exit code 2."""
+
+
+class ConnectionSettings(BaseSettings):
+    """Zenoh connection, swarm name, Prometheus port and logging: shared by every service."""
+
+    model_config = SettingsConfigDict(env_prefix="DMPC_", extra="forbid", frozen=True)
+
+    swarm: str = Field("default", description="swarm name: keys live under dmpc/<swarm>/")
+    mode: Literal["client", "peer", "router"] = Field("client", description="Zenoh session mode")
+    connect: Endpoints = Field(default_factory=list, description="Zenoh endpoints to connect to, comma-separated")
+    listen: Endpoints = Field(default_factory=list, description="Zenoh endpoints to listen on, comma-separated")
+    no_multicast_scouting: bool = Field(False, description="disable Zenoh multicast scouting")
+    metrics_port: int = Field(9100, ge=0, le=65535, description="Prometheus HTTP port (0: none)")
+    metrics_host: str = Field("0.0.0.0", description="address the Prometheus endpoint binds to")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
+
+    @field_validator("connect", "listen", mode="before")
+    @classmethod
+    def _split(cls, value):
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
+
+    @field_validator("swarm")
+    @classmethod
+    def _swarm_name(cls, value: str) -> str:
+        return check_name(value)
+
+
+def zenoh_config(settings: ConnectionSettings) -> zenoh.Config:
+    """Returns the Zenoh configuration of these settings."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    if settings.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    if settings.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    if settings.no_multicast_scouting:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def _flag_type(annotation):
+    """Returns (argparse kwargs) for a field annotation."""
+    origin = typing.get_origin(annotation)
+    if origin is Annotated:
+        return _flag_type(typing.get_args(annotation)[0])
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return _flag_type(args[0])
+    if origin is Literal:
+        choices = typing.get_args(annotation)
+        return {"choices": choices, "type": type(choices[0])}
+    if annotation is bool:
+        return {"action": "store_const", "const": True}
+    if origin is list:
+        return {"type": str, "metavar": "A,B"}
+    if annotation in (int, float, str):
+        return {"type": annotation}
+    return {"type": str}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line instead of usage + exit inside the parser
+        raise SettingsError(f"{self.prog}: {message}")
+
+
+def parser_for(model: type[BaseSettings], prog: str) -> argparse.ArgumentParser:
+    """Returns an argparse parser with one flag per settings field (defaults None: unset)."""
+    doc = (model.__doc__ or "").strip().splitlines()
+    p = _Parser(prog=prog, description=doc[0] if doc else None,
+                                epilog="Every flag also reads DMPC_<FLAG> from the environment.")
+    for name, field in model.model_fields.items():
+        default = "required" if field.is_required() else f"default {field.get_default(call_default_factory=True)!r}"
+        p.add_argument("--" + name.replace("_", "-"), dest=name, default=None,
+                       help=f"{field.description or ''} ({default})", **_flag_type(field.annotation))
+    return p
+
+
+def parse_settings(model: type[S], argv: list[str] | None, prog: str) -> S:
+    """Returns validated settings from argv and the environment; raises SettingsError with one line."""
+    p = parser_for(model, prog)
+    args = p.parse_args(argv)
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    try:
+        return model(**given)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(map(str, first["loc"])) or "settings"
+        raise SettingsError(f"{prog}: {where}: {first['msg']}") from None
+
+
+def setup_logging(settings: ConnectionSettings, name: str) -> logging.Logger:
+    """Returns the service logger, configured once on stderr, after logging the settings once."""
+    logging.basicConfig(level=settings.log_level.upper(), stream=sys.stderr,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    zenoh.init_log_from_env_or("error")
+    log = logging.getLogger(name)
+    log.info("settings %s", settings.model_dump_json())
+    return log
+
+
+def run_cli(model: type[S], main, argv: list[str] | None, prog: str) -> int:
+    """Parses settings and runs main(settings); returns the exit code (2 for bad settings, 130 on Ctrl-C)."""
+    try:
+        settings = parse_settings(model, argv, prog)
+    except SettingsError as err:
+        print(str(err), file=sys.stderr)
+        return 2
+    try:
+        return int(main(settings) or 0)
+    except KeyboardInterrupt:
+        return 130

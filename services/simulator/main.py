@@ -1,0 +1,246 @@
+"""The plant simulator process: integrates the robots and publishes their poses, one step per input round.
+
+    dmpc simulator --agents 3 --duration-s 10 --timing sync --connect tcp/127.0.0.1:7447
+    python -m services.simulator --help
+
+Waits until every agent is alive (liveliness `alive/agent/<i>`), publishes the run (scenario,
+horizon, p_bar, codec, timing) on `run`, then per step t: publishes `state`, collects `input/<i>`,
+applies them to the plant and publishes the step record on `stats/simulator`. Timing:
+- sync: the step ends when every live agent's input of step t is there (the state is resent
+  every `RESEND_S` while waiting, `sync_timeout_s` at most).
+- realtime: a tick every dt on the wall clock; an agent whose input missed the tick keeps its
+  previous input (zero before the first), an agent that vanished gets zero.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from dmpc.formation import DT_S
+from dmpc.plant import make_plant
+from dmpc.scenarios import test_scenario
+from schemas import keys, wire
+from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
+from services.settings import run_cli, setup_logging, zenoh_config
+from services.simulator.config import SimulatorConfig
+
+RESEND_S = 2.0
+SETTLE_S = 0.3  # between the run message and the first state, so every agent has set up the run
+
+
+class SimulatorNode:
+    """The plant of one swarm on a Zenoh session; `play()` runs one scenario."""
+
+    def __init__(self, config: SimulatorConfig, session: zenoh.Session, log):
+        self.config, self.session, self.log = config, session, log
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.stopping = threading.Event()
+        self.alive: dict[str, set[int]] = {"agent": set(), "metrics": set()}
+        self.lost: list[tuple[int, int]] = []  # (agent, step) of agents that vanished during a run
+        self.t = -1
+        swarm = config.swarm
+        self.state_pub = session.declare_publisher(keys.state_key(swarm), express=True,
+                                                   congestion_control=zenoh.CongestionControl.BLOCK)
+        self.run_pub = session.declare_publisher(keys.run_key(swarm), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.step_pub = session.declare_publisher(keys.stats_key(swarm, "simulator"),
+                                                  congestion_control=zenoh.CongestionControl.BLOCK)
+        self.current: RunControl | None = None  # answered on `run` as a queryable (late joiners)
+        self.queryable = session.declare_queryable(keys.run_key(swarm), self._on_query)
+        self.subs = [
+            session.declare_subscriber(keys.input_key(swarm), self._on_input),
+            session.liveliness().declare_subscriber(keys.alive_key(swarm), self._on_alive, history=True),
+        ]
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        current = self.current
+        if current is not None:
+            query.reply(keys.run_key(self.config.swarm), wire.encode(current))
+
+    def _on_input(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), Input)
+            if msg.agent != keys.agent_of(str(sample.key_expr)) or msg.agent >= self.config.agents:
+                raise wire.WireError(f"agent id {msg.agent} does not fit key {sample.key_expr}")
+        except wire.WireError as err:
+            self.events.put(("bad", str(err)))
+            return
+        self.events.put(("input", msg))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        role_id = keys.alive_of(str(sample.key_expr))
+        if role_id and role_id[0] in self.alive and role_id[1].isdigit():
+            self.events.put(("alive", role_id[0], int(role_id[1]), sample.kind == zenoh.SampleKind.PUT))
+
+    def _next(self, until: float) -> tuple | None:
+        """Returns the next input event before monotonic time `until`, handling presence on the way."""
+        while not self.stopping.is_set():
+            timeout = until - time.monotonic()
+            if timeout <= 0:
+                return None
+            try:
+                event = self.events.get(timeout=min(timeout, 0.2))
+            except queue.Empty:
+                continue
+            if event[0] == "alive":
+                _, role, ident, up = event
+                if up:
+                    self.alive[role].add(ident)
+                elif ident in self.alive[role]:
+                    self.alive[role].discard(ident)
+                    if role == "agent" and self.t >= 0:
+                        self.lost.append((ident, self.t))
+                        self.log.warning("agent %d vanished at step %d", ident, self.t)
+                return event
+            if event[0] == "bad":
+                self.log.warning("dropped a malformed input: %s", event[1])
+                continue
+            return event
+        return None
+
+    def _wait_ready(self) -> bool:
+        cfg = self.config
+        deadline = time.monotonic() + cfg.start_timeout_s
+        while not self.stopping.is_set():
+            agents_ok = len(self.alive["agent"] & set(range(cfg.agents))) == cfg.agents
+            if agents_ok and (not cfg.wait_for_metrics or self.alive["metrics"]):
+                return True
+            if time.monotonic() >= deadline:
+                self.log.warning("starting with agents %s alive of %d", sorted(self.alive["agent"]), cfg.agents)
+                return bool(self.alive["agent"])
+            self._next(min(deadline, time.monotonic() + 0.2))
+        return False
+
+    def play(self, run_id: str) -> RunControl | None:
+        """Runs one scenario; returns the stop message published at its end (None if never started)."""
+        cfg = self.config
+        if not self._wait_ready():
+            return None
+        scenario = test_scenario(cfg.agents, cfg.seed)
+        steps = math.ceil(round(cfg.duration_s / DT_S, 9))
+        start = RunControl(run_id=run_id, command="start", mode=cfg.timing,
+                           scenario=ScenarioModel(initial=scenario.initial, goal=scenario.goal,
+                                                  formation=scenario.formation),
+                           horizon=cfg.horizon, iterations=cfg.iterations, steps=steps, codec=cfg.codec,
+                           dt_s=DT_S, started_s=time.time())
+        self.current = start
+        self.run_pub.put(wire.encode(start))
+        self.log.info("run %s started: N=%d, %d steps, %s", run_id, cfg.agents, steps, cfg.timing)
+        time.sleep(SETTLE_S)
+        plant = make_plant(cfg.plant, scenario.initial)
+        self.lost = []
+        last_inputs = np.zeros((cfg.agents, 2))
+        epoch = time.monotonic()
+        done, reason = 0, "finished"
+        for t in range(steps):
+            if self.stopping.is_set():
+                reason = "interrupted"
+                break
+            self.t = t
+            poses = plant.poses.copy()
+            state = State(run_id=run_id, t=t, time_s=t * DT_S, poses=poses, sent_s=time.time())
+            self.state_pub.put(wire.encode(state))
+            if cfg.timing == "sync":
+                got = self._collect_sync(t, state)
+            else:
+                got = self._collect_until(t, epoch + (t + 1) * DT_S)
+            inputs, values = last_inputs.copy(), np.zeros(cfg.agents)
+            if cfg.timing == "sync":
+                inputs[:] = 0.0
+            for i in range(cfg.agents):
+                if i in got:
+                    inputs[i], values[i] = got[i].u, got[i].value_function
+                elif i not in self.alive["agent"]:
+                    inputs[i] = 0.0
+            missing = [i for i in range(cfg.agents) if i not in got]
+            last_inputs = inputs
+            plant.step(inputs)
+            record = StepRecord(run_id=run_id, t=t, time_s=t * DT_S, poses=poses, inputs=inputs,
+                                values=np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0),
+                                missing=missing, sent_s=time.time())
+            self.step_pub.put(wire.encode(record))
+            done = t + 1
+            if done % max(1, steps // 10) == 0 or done == steps:
+                self.log.info("step %d/%d J=%.3e missing %s", done, steps, values[0], missing)
+        self.t = -1
+        stop = start.model_copy(update={"command": "stop", "steps_done": done, "reason": reason,
+                                        "lost": sorted({a for a, _ in self.lost}), "final_poses": plant.poses.copy()})
+        self.current = None
+        self.run_pub.put(wire.encode(stop))
+        return stop
+
+    def _collect_sync(self, t: int, state: State) -> dict[int, Input]:
+        got: dict[int, Input] = {}
+        deadline = time.monotonic() + self.config.sync_timeout_s
+        resend = time.monotonic() + RESEND_S
+        while not self.stopping.is_set():
+            if all(i in got for i in self.alive["agent"]):
+                return got
+            now = time.monotonic()
+            if now >= deadline:
+                self.log.warning("step %d: no input from %s after %.1f s", t,
+                                 sorted(set(self.alive["agent"]) - set(got)), self.config.sync_timeout_s)
+                return got
+            if now >= resend:  # an agent that missed the state (or joined late) gets it again
+                self.state_pub.put(wire.encode(state))
+                resend = now + RESEND_S
+            event = self._next(min(deadline, resend))
+            if event and event[0] == "input" and event[1].t == t:
+                got[event[1].agent] = event[1]
+        return got
+
+    def _collect_until(self, t: int, tick: float) -> dict[int, Input]:
+        got: dict[int, Input] = {}
+        while True:
+            event = self._next(tick)
+            if event is None:
+                return got
+            if event[0] == "input" and event[1].t == t:
+                got[event[1].agent] = event[1]
+
+
+def main(config: SimulatorConfig) -> int:
+    """Runs the simulator for `runs` scenarios (0: forever); returns the exit code."""
+    log = setup_logging(config, "simulator")
+    if config.metrics_port:
+        from prometheus_client import start_http_server
+
+        start_http_server(config.metrics_port, addr=config.metrics_host)
+    with zenoh.open(zenoh_config(config)) as session:
+        node = SimulatorNode(config, session, log)
+        signal.signal(signal.SIGTERM, lambda *_: node.stopping.set())
+        token = session.liveliness().declare_token(keys.alive_key(config.swarm, "simulator", 0))
+        try:
+            count = 0
+            while not node.stopping.is_set() and (config.runs == 0 or count < config.runs):
+                run_id = config.run_id or f"run-{int(time.time() * 1000)}"
+                if config.run_id and config.runs != 1:
+                    run_id = f"{config.run_id}-{count}"
+                stop = node.play(run_id)
+                if stop is None:
+                    log.error("no agent alive after %.0f s; giving up", config.start_timeout_s)
+                    return 1
+                log.info("run %s %s after %d steps; lost agents %s", run_id, stop.reason, stop.steps_done, stop.lost)
+                count += 1
+            time.sleep(0.2)  # let the stop message leave before the session closes
+        except KeyboardInterrupt:
+            return 130
+        finally:
+            token.undeclare()
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """`dmpc simulator ...`: returns the exit code."""
+    return run_cli(SimulatorConfig, main, argv, "dmpc simulator")
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

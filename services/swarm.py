@@ -1,0 +1,314 @@
+"""`dmpc swarm`: a local multi-process swarm on loopback that runs one scenario.
+
+    dmpc swarm --agents 4 --codec none --mode realtime --duration 20 --out runs/swarm-demo
+
+Starts a Zenoh router (`python -m services.router`), the metrics service, N agents and the
+simulator as separate OS processes on 127.0.0.1 with free ports, shows progress on stderr, prints
+one JSON line (the keys of `dmpc simulate`, `info_received_per_agent` among them) and leaves the
+run folder (summary.json, trajectory.csv, record.jsonl, logs/) in --out. Stops everything on
+Ctrl-C too. `Swarm` is the same thing as a context manager, for tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dmpc.formation import DT_S
+from schemas import keys, wire
+from schemas.messages import StepRecord
+
+REPO = Path(__file__).resolve().parent.parent
+STOP_GRACE_S = 5.0
+
+
+def run_steps(duration_s: float) -> int:
+    """Returns the number of time steps of a run of duration_s (as `dmpc simulate` counts them)."""
+    return math.ceil(round(duration_s / DT_S, 9))
+
+
+def free_port() -> int:
+    """Returns a TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(port: int, timeout_s: float) -> bool:
+    """Returns True once 127.0.0.1:port accepts connections, False after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.05)
+    return False
+
+
+@dataclass
+class SwarmOptions:
+    """What a local swarm runs: the flags of `dmpc simulate` plus the timing mode and where things go."""
+
+    agents: int = 2
+    horizon: int = 20
+    iterations: int = 3
+    duration_s: float = 10.0
+    codec: str = "none"
+    seed: int = 0
+    plant: str = "kinematic"
+    policy: str | None = None
+    direction: str = "newton"
+    combination: str = "bold"
+    models: str | None = None
+    mode: str = "sync"
+    out: Path = field(default_factory=lambda: Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S"))
+    swarm: str = field(default_factory=lambda: f"s{os.getpid()}x{int(time.time() * 1000) % 100000}")
+    metrics: bool = True  # Prometheus endpoints (free ports) in every agent and the metrics service
+    sync_timeout_s: float = 10.0
+    log_level: str = "info"
+    start_timeout_s: float = 120.0
+
+
+class Swarm:
+    """A running local swarm; use as `with Swarm(options) as swarm: summary = swarm.wait()`."""
+
+    def __init__(self, options: SwarmOptions):
+        self.options = options
+        self.out = Path(options.out)
+        self.router_port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
+        n = options.agents
+        self.agent_ports = [free_port() if options.metrics else 0 for _ in range(n)]
+        self.metrics_port = free_port() if options.metrics else 0
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.args: dict[str, list[str]] = {}
+        self.run_id = options.swarm
+        self.started = 0.0
+
+    def connection(self) -> list[str]:
+        return ["--swarm", self.options.swarm, "--connect", self.endpoint, "--no-multicast-scouting",
+                "--log-level", self.options.log_level]
+
+    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+        env.setdefault("OMP_NUM_THREADS", "1")
+        self.args[name] = args
+        log = open(self.out / "logs" / f"{name}.log", "a")
+        # Own session: Ctrl-C reaches the launcher only, which stops the children in order.
+        proc = subprocess.Popen([sys.executable, *args], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True, cwd=str(REPO))
+        log.close()
+        self.procs[name] = proc
+        return proc
+
+    def start(self) -> Swarm:
+        """Starts router, metrics, agents and simulator; returns self once the router listens."""
+        o = self.options
+        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        self.started = time.monotonic()
+        self._spawn("router", ["-m", "services.router", "--listen", self.endpoint])
+        if not wait_for_port(self.router_port, 15.0):
+            self.stop()
+            raise RuntimeError(f"router did not listen on {self.endpoint}; see {self.out}/logs/router.log")
+        self._spawn("metrics", ["-m", "services.metrics", *self.connection(), "--out", str(self.out.resolve()),
+                                "--flat", "--runs", "1", "--metrics-port", str(self.metrics_port),
+                                "--metrics-host", "127.0.0.1"])
+        agent_flags = ["--agents", str(o.agents), "--horizon", str(o.horizon), "--codec", o.codec,
+                       "--direction", o.direction, "--combination", o.combination, "--runs", "1",
+                       "--sync-timeout-s", str(o.sync_timeout_s), "--metrics-host", "127.0.0.1"]
+        if o.policy:
+            agent_flags += ["--policy", o.policy]
+        if o.models:
+            agent_flags += ["--models", str(Path(o.models).resolve())]
+        for i in range(o.agents):
+            self._spawn(f"agent-{i}", ["-m", "services.agent", *self.connection(), "--agent-id", str(i),
+                                       "--metrics-port", str(self.agent_ports[i]), *agent_flags])
+        self._spawn("simulator", ["-m", "services.simulator", *self.connection(), "--agents", str(o.agents),
+                                  "--horizon", str(o.horizon), "--iterations", str(o.iterations),
+                                  "--duration-s", str(o.duration_s), "--seed", str(o.seed), "--plant", o.plant,
+                                  "--codec", o.codec, "--timing", o.mode, "--run-id", self.run_id,
+                                  "--wait-for-metrics", "--runs", "1", "--metrics-port", "0",
+                                  "--start-timeout-s", str(o.start_timeout_s)])
+        return self
+
+    def __enter__(self) -> Swarm:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def kill(self, name: str) -> None:
+        """Kills one process (SIGKILL), as a crash would."""
+        proc = self.procs[name]
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+    def respawn(self, name: str) -> None:
+        """Starts a process again with its original flags (an agent rejoins through the `run` queryable)."""
+        if self.procs[name].poll() is None:
+            raise RuntimeError(f"{name} is still running")
+        self._spawn(name, self.args[name])
+
+    def wait(self, timeout_s: float | None = None, on_step=None) -> dict:
+        """Waits for the run to end; returns its summary (summary.json); raises TimeoutError."""
+        o = self.options
+        steps = run_steps(o.duration_s)
+        limit = timeout_s or (o.start_timeout_s + 60.0 + steps * (0.5 if o.mode == "realtime" else 2.0))
+        deadline = time.monotonic() + limit
+        watcher = _ProgressWatcher(self, on_step) if on_step else None
+        try:
+            sim = self.procs["simulator"]
+            while sim.poll() is None:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"swarm run did not end within {limit:.0f} s; logs in {self.out}/logs")
+                time.sleep(0.1)
+            metrics = self.procs["metrics"]
+            try:
+                metrics.wait(timeout=15.0)
+            except subprocess.TimeoutExpired:
+                metrics.terminate()
+                metrics.wait(timeout=STOP_GRACE_S)
+        finally:
+            if watcher:
+                watcher.close()
+        summary_path = self.out / "summary.json"
+        if not summary_path.exists():
+            raise RuntimeError(f"no summary written; simulator exit {sim.returncode}; logs in {self.out}/logs")
+        summary = json.loads(summary_path.read_text())
+        summary["swarm_wall_seconds"] = round(time.monotonic() - self.started, 3)
+        summary["exit_codes"] = {name: p.poll() for name, p in self.procs.items()}
+        return summary
+
+    def stop(self) -> None:
+        """Stops every process: simulator and metrics first (so the record is written), router last."""
+        for name in ("simulator", "metrics"):
+            self._terminate([self.procs[name]] if name in self.procs else [])
+        self._terminate([p for n, p in self.procs.items() if n != "router"])
+        self._terminate([self.procs["router"]] if "router" in self.procs else [])
+
+    @staticmethod
+    def _terminate(procs: list[subprocess.Popen]) -> None:
+        running = [p for p in procs if p.poll() is None]
+        for proc in running:
+            proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for proc in running:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+
+
+class _ProgressWatcher:
+    """Follows stats/simulator on its own Zenoh session and calls on_step(t, steps, value)."""
+
+    def __init__(self, swarm: Swarm, on_step):
+        import zenoh
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([swarm.endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        steps = run_steps(swarm.options.duration_s)
+        self.session = zenoh.open(conf)
+
+        def show(sample) -> None:
+            try:
+                rec = wire.decode(sample.payload.to_bytes(), StepRecord)
+            except wire.WireError:
+                return
+            on_step(rec.t, steps, float(rec.values[0]))
+
+        self.sub = self.session.declare_subscriber(keys.stats_key(swarm.options.swarm, "simulator"), show)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def options_from_args(args: argparse.Namespace) -> SwarmOptions:
+    """Returns SwarmOptions from `dmpc swarm` flags; raises UsageError on bad input."""
+    from services.cli import UsageError
+    from services.runs import validated
+
+    if args.channel != "ideal":
+        raise UsageError("dmpc swarm: --channel must be ideal; real links (tc on veth pairs) give the swarm its channel")
+    validated(args)  # the same checks as `dmpc simulate`: agents, horizon, codec loads and fits
+    out = Path(args.out) if args.out else Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
+    return SwarmOptions(agents=args.agents, horizon=args.horizon, iterations=args.iterations,
+                        duration_s=args.duration, codec=args.codec, seed=args.seed, plant=args.plant,
+                        policy=args.policy, direction=args.direction, combination=args.combination,
+                        models=args.models, mode=args.mode, out=out, metrics=not args.no_metrics,
+                        sync_timeout_s=args.sync_timeout, log_level=args.log_level)
+
+
+def parser() -> argparse.ArgumentParser:
+    from services.cli import _Parser, add_simulation_arguments
+
+    p = _Parser(prog="dmpc swarm", description="Run one scenario on a local multi-process swarm (loopback).")
+    add_simulation_arguments(p)
+    p.set_defaults(duration=20.0)
+    p.add_argument("--mode", default="sync", choices=["sync", "realtime"],
+                   help="sync: barrier per iteration (same trajectory as dmpc simulate); realtime: a tick every dt")
+    p.add_argument("--out", default=None, help="run folder (default runs/swarm-<time>)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--plot", action="store_true", help="also draw the plots into the run folder (needs matplotlib)")
+    p.add_argument("--no-metrics", action="store_true", help="no Prometheus endpoints")
+    p.add_argument("--sync-timeout", type=float, default=10.0, help="sync mode: longest wait for a plan, seconds")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
+                   help="log level of the services (their logs go to <out>/logs/)")
+    return p
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """`dmpc swarm ...`: prints the summary line; returns the exit code."""
+    from services.cli import UsageError
+    from services.runs import Progress
+
+    try:
+        args = parser().parse_args(argv)
+        options = options_from_args(args)
+    except UsageError as err:
+        print(str(err), file=sys.stderr)
+        return 2
+    progress = Progress(f"swarm N={options.agents} {options.codec} {options.mode}", enabled=not args.quiet)
+    swarm = Swarm(options)
+    try:
+        swarm.start()
+        if not args.quiet:
+            print(f"swarm {options.swarm}: router {swarm.endpoint}, metrics :{swarm.metrics_port}, "
+                  f"agents {swarm.agent_ports}, logs {options.out}/logs", file=sys.stderr)
+        summary = swarm.wait(on_step=progress)
+    except KeyboardInterrupt:
+        print("\ndmpc swarm: interrupted; stopping", file=sys.stderr)
+        swarm.stop()
+        return 130
+    except (RuntimeError, TimeoutError) as err:
+        print(f"dmpc swarm: {err}", file=sys.stderr)
+        swarm.stop()
+        return 1
+    swarm.stop()
+    summary["run_dir"] = str(options.out)
+    if args.plot:
+        from services.plots import plot_run
+
+        summary["plots"] = [str(path) for path in plot_run(options.out)]
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,165 @@
+"""The codec trainer: models as the paper describes them, recording, training, search, export, CLI.
+
+    .venv/bin/pytest tests/test_codec_trainer.py
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from services.codec_trainer import main as trainer_main  # noqa: E402
+from services.codec_trainer.config import TrainConfig  # noqa: E402
+from services.codec_trainer.export import decoder_model, encoder_model, export, parity  # noqa: E402
+from services.codec_trainer.models import NAMES, Arch, Codec  # noqa: E402
+from services.codec_trainer.record import fingerprint, load, record_scenario  # noqa: E402
+from services.codec_trainer.train import Data, fit, search  # noqa: E402
+
+# torch's first optimizer step sets TORCHINDUCTOR_CACHE_DIR in os.environ; do it at import, before
+# the fixture that checks tests leave the environment unchanged.
+_w = torch.zeros(1, requires_grad=True)
+torch.optim.Adam([_w]).step()
+
+
+def plans(batch: int, horizon: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, horizon)[None, :, None]
+    return (rng.uniform(0.2, 0.8, (batch, 1, 2)) * np.cos(np.pi * t + rng.uniform(0, 3, (batch, 1, 2)))).astype(np.float32)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_latent_is_ten_numbers_and_only_the_first_decoder_layer_starts_from_it(name):
+    torch.manual_seed(0)
+    model = Codec(Arch(name, layers=3))
+    x = torch.from_numpy(plans(4, 20))
+    z = model.encode(x)
+    assert z.shape == (4, 10)
+    assert model(x).shape == (4, 20, 2)
+    if name in ("shred", "ae"):
+        return
+    _, h, c = model.initial(z)
+    assert all(torch.count_nonzero(s) == 0 for s in h[1:] + c[1:])  # upper layers start at zero
+    assert torch.count_nonzero(h[0]) + torch.count_nonzero(c[0]) > 0
+
+
+def test_the_latent_is_the_last_encoder_layer_state():
+    torch.manual_seed(0)
+    x = torch.from_numpy(plans(3, 20))
+    for name, pick in (("shred", lambda h, c: h), ("cell-lstm", lambda h, c: c)):
+        model = Codec(Arch(name))
+        _, (h, c) = model.encoder(x)
+        assert torch.allclose(model.encode(x), pick(h[-1], c[-1]))
+
+
+def test_lstm_decoder_reconstructs_in_reverse_order():
+    torch.manual_seed(0)
+    model = Codec(Arch("lstm-fflh"))
+    z = model.encode(torch.from_numpy(plans(2, 22)))
+    # the first decoder step emits u(H-1): the plan for H = 20 is the tail of the plan for H = 24
+    assert torch.allclose(model.decode(z, 24)[:, 4:], model.decode(z, 20), atol=1e-6)
+
+
+def test_unknown_architecture_rejected():
+    with pytest.raises(ValueError, match="unknown codec"):
+        Arch("transformer")
+    with pytest.raises(ValueError, match="layers"):
+        Arch("shred", layers=4)
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("layers", [1, 2])
+def test_onnx_export_matches_torch(name, layers):
+    torch.manual_seed(layers)
+    model = Codec(Arch(name, layers=layers, activation="relu" if name == "lstm-ffl" else "tanh"))
+    horizons = [20] if name in ("shred", "ae") else [18, 20, 25]
+    data = {h: plans(32, h, h) * 1.2 for h in horizons}
+    assert parity(model, encoder_model(model), decoder_model(model, 25), data) < 1e-5
+
+
+def test_export_refuses_a_graph_that_differs_from_torch(tmp_path, monkeypatch):
+    from services.codec_trainer import export as export_module
+
+    model = Codec(Arch("shred"))
+    monkeypatch.setattr(export_module, "parity", lambda *a, **k: 1e-3)
+    with pytest.raises(RuntimeError, match="differs from torch"):
+        export(model, tmp_path / "shred", {}, {20: plans(4, 20)})
+    assert not (tmp_path / "shred" / "manifest.json").exists()
+
+
+def test_manifest_records_what_rebuilds_the_codec(tmp_path):
+    model = Codec(Arch("lstmp"))
+    m = export(model, tmp_path / "lstmp", {"horizons": [20, 21], "validation_loss": 0.5, "data_fingerprint": "abc"},
+               {20: plans(8, 20)})
+    assert m["constructor"]["name"] == "lstmp" and m["latent_size"] == 10 and m["horizon_range"] == [18, 25]
+    assert m["data_fingerprint"] == "abc" and m["validation_loss"] == 0.5 and "onnxruntime" in m["versions"]
+    assert set(m["files"]) == {"encoder.onnx", "decoder.onnx"}
+    rebuilt = Codec(Arch(**json.loads((tmp_path / "lstmp" / "manifest.json").read_text())["constructor"]))
+    assert rebuilt.arch == model.arch
+
+
+def test_recording_one_short_scenario_and_its_fingerprint(tmp_path):
+    seed, horizon, arr = record_scenario((0, 20, 1.0, 3))
+    assert arr.shape == (4 * 4, 20, 2) and arr.dtype == np.float32  # 4 steps x (p_bar + 1) candidates
+    assert np.all(np.abs(arr) <= 1.0 + 1e-6)
+    arrays = {"h20": arr, "seeds_h20": np.zeros(len(arr), np.int64)}
+    fp = fingerprint(arrays, {"duration_s": 1.0})
+    assert fp != fingerprint(arrays, {"duration_s": 2.0})
+    np.savez_compressed(tmp_path / "p.npz", fingerprint=np.array(fp), settings=np.array(json.dumps({"duration_s": 1.0})),
+                        **arrays)
+    got, fp2, _ = load(tmp_path / "p.npz")
+    assert fp2 == fp and np.array_equal(got[20], arr)
+    arrays["h20"] = arr + 1e-3
+    np.savez_compressed(tmp_path / "q.npz", fingerprint=np.array(fp), settings=np.array(json.dumps({"duration_s": 1.0})),
+                        **arrays)
+    with pytest.raises(ValueError, match="fingerprint"):
+        load(tmp_path / "q.npz")
+
+
+def test_fit_lowers_the_loss_and_restores_the_best_weights():
+    torch.manual_seed(0)
+    x = plans(256, 20)
+    data = Data({20: x[:230]}, {20: x[230:]})
+    model = Codec(Arch("shred"))
+    with torch.no_grad():
+        before = float(torch.mean((model(torch.from_numpy(x[230:])) - torch.from_numpy(x[230:])) ** 2))
+    res = fit(model, data, 1e-2, 64, 8, 3, 60, 0, "test", log=open("/dev/null", "w"))
+    with torch.no_grad():
+        after = float(torch.mean((model(torch.from_numpy(x[230:])) - torch.from_numpy(x[230:])) ** 2))
+    assert after < before
+    assert after == pytest.approx(res["validation_loss"], rel=1e-4)  # the weights in the model are the best ones
+
+
+def test_search_is_resumable_from_sqlite(tmp_path):
+    x = plans(64, 20)
+    data = Data({20: x[:56]}, {20: x[56:]})
+    config = TrainConfig(trials=1, trial_epochs=1, search_samples=56, search_seconds=30)
+    log = open("/dev/null", "w")
+    first = search("ae", data, config, tmp_path, log)
+    assert first["search_trials"] == 1 and (tmp_path / "optuna" / "ae.db").exists()
+    again = search("ae", data, config.model_copy(update={"trials": 2}), tmp_path, log)
+    assert again["search_trials"] == 2  # one more trial, the first one kept
+
+
+def test_cli_bad_input_is_one_line_and_exit_2(capsys):
+    assert trainer_main.train_cli(["fly"]) == 2
+    assert trainer_main.train_cli(["build", "--codecs", "shred,gpt"]) == 2
+    assert trainer_main.codecs_cli(["--colour"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all("Traceback" not in line for line in err)
+
+
+def test_codecs_cli_lists_json(capsys, tmp_path):
+    assert trainer_main.codecs_cli(["--json", "--models", str(tmp_path)]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert rows["f16"]["wire_bytes_h20"] == 80 and rows["dct10"]["wire_bytes_h20"] == 40
+    assert rows["shred"]["status"] == "unavailable"  # nothing in the empty folder
+
+
+def test_quick_build_config_is_small():
+    q = trainer_main.BuildConfig.quick_config(Path("o"), Path("w"))
+    assert q.quick and q.record.scenarios_main <= 8 and q.train.max_epochs <= 5
