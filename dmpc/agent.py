@@ -32,6 +32,8 @@ class SolverConfig:
     max_trials: int = 32  # backtracking steps before giving up on this iteration
     combination: Combination = "bold"
     policy: Policy = "sender-exact"
+    shift_floor: float = 1e-10  # Hessian shift, see positive_definite
+    shift_margin: float = 0.0
 
     def __post_init__(self) -> None:
         if self.iterations_per_step < 1:
@@ -65,7 +67,8 @@ def positive_definite(hess: np.ndarray, floor: float = 1e-10, margin: float = 0.
             tau = 2 * tau
 
 
-def newton_direction(grad: np.ndarray, hess: np.ndarray, lower, upper, u: np.ndarray) -> np.ndarray:
+def newton_direction(grad: np.ndarray, hess: np.ndarray, lower, upper, u: np.ndarray,
+                     floor: float = 1e-10, margin: float = 0.0) -> np.ndarray:
     """Returns the projected-Newton direction (Bertsekas 1982) for min J on the box.
 
     Variables at a bound whose gradient pushes outward are held (gradient step, which projection
@@ -76,7 +79,7 @@ def newton_direction(grad: np.ndarray, hess: np.ndarray, lower, upper, u: np.nda
     d = -grad.copy()
     free = ~held
     if free.any():
-        chol = positive_definite(hess[np.ix_(free, free)])
+        chol = positive_definite(hess[np.ix_(free, free)], floor, margin)
         d[free] = -np.linalg.solve(chol.T, np.linalg.solve(chol, grad[free]))
     return d
 
@@ -113,7 +116,7 @@ class Agent:
         grad = block.grad
         u = self.iterate[i].ravel()
         if cfg.direction == "newton":
-            d = newton_direction(grad, block.hess, -self.upper, self.upper, u)
+            d = newton_direction(grad, block.hess, -self.upper, self.upper, u, cfg.shift_floor, cfg.shift_margin)
         else:
             d = -grad
         step = self._backtrack(block, u, d)

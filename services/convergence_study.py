@@ -22,10 +22,10 @@ from dmpc.scenarios import test_scenario
 T_END_S = {2: 200.0, 3: 200.0, 4: 200.0, 5: 300.0, 6: 450.0}  # the paper's durations
 
 
-def _run(job: tuple[str, int, int, int]) -> tuple[str, int, int, float, dict[str, int]]:
-    variant, agents, seed, horizon = job
+def _run(job: tuple[str, int, int, int, float, float]) -> tuple[str, int, int, float, dict[str, int]]:
+    variant, agents, seed, horizon, floor, margin = job
     combination, _, direction = variant.partition("/")
-    solver = SolverConfig(combination=combination, direction=direction or "newton")
+    solver = SolverConfig(combination=combination, direction=direction or "newton", shift_floor=floor, shift_margin=margin)
     res = simulate(test_scenario(agents, seed), horizon, T_END_S.get(agents, 450.0), solver)
     return variant, agents, seed, res.final_cost, res.weight_counts
 
@@ -37,8 +37,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=int, default=20)
     ap.add_argument("--variants", nargs="+", default=["bold", "safeguarded", "plain"])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--shift-floor", type=float, default=SolverConfig.shift_floor)
+    ap.add_argument("--shift-margin", type=float, default=SolverConfig.shift_margin)
     args = ap.parse_args(argv)
-    jobs = [(v, n, s, args.horizon) for v in args.variants for n in args.agents for s in range(args.seeds)]
+    jobs = [(v, n, s, args.horizon, args.shift_floor, args.shift_margin)
+            for v in args.variants for n in args.agents for s in range(args.seeds)]
     finals: dict[tuple[str, int], list[float]] = {}
     weights: dict[tuple[str, int], dict[str, int]] = {}
     with mp.get_context("spawn").Pool(args.workers) as pool:
@@ -49,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
                 total[w] = total.get(w, 0) + c
             sys.stderr.write(f"\r{k + 1}/{len(jobs)} {variant} N={agents} seed={seed}: {final:.2e}   ")
     sys.stderr.write("\n")
-    print(f"T_end per N: {T_END_S}, seeds 0..{args.seeds - 1}; weights: the convex-step weight agent 0 took\n")
+    print(f"T_end per N: {T_END_S}, seeds 0..{args.seeds - 1}, Hessian shift floor {args.shift_floor:g} margin "
+          f"{args.shift_margin:g}; weights: the convex-step weight agent 0 took\n")
     print("| variant | N | H | below 1e-10 | median | max | weights taken |")
     print("|---|---|---|---|---|---|---|")
     for (variant, agents), values in sorted(finals.items()):
