@@ -77,18 +77,22 @@ RUN for size in ${DMPC_WARM_SIZES}; do \
     done \
     && ls /var/cache/dmpc/casadi
 EXPOSE 9100
+# Healthy = the Prometheus endpoint answers. `dmpc codec-server` has none; compose.yaml gives it a
+# Zenoh liveliness check instead.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/metrics' % os.environ.get('DMPC_METRICS_PORT', '9100'), timeout=2)"]
 ENTRYPOINT ["/usr/bin/tini", "--"]
 CMD ["dmpc", "agent"]
 
-# trainer: the codec-trainer (`dmpc train ...`) with torch; CPU wheels from PyTorch's index (on
-# arm64 PyPI's own torch wheels are CPU-only as well). Not needed to run a swarm.
+# trainer: the codec-trainer (`dmpc train ...`) with torch. CPU wheels from PyTorch's index for
+# both architectures: PyPI's torch 2.13 wheels pull the CUDA libraries (several GB), on arm64 too.
+# The runtime pins stay as they are (-c). Not needed to run a swarm.
 FROM app AS trainer
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 USER 0:0
-RUN pip install --only-binary=:all: --index-url "${TORCH_INDEX_URL}" torch==2.13.0 \
-    && pip install --only-binary=:all: onnx==1.23.2 optuna==5.1.0
+COPY deploy/requirements-runtime.txt /tmp/requirements-runtime.txt
+RUN pip install --only-binary=:all: --index-url "${TORCH_INDEX_URL}" -c /tmp/requirements-runtime.txt torch==2.13.0 \
+    && pip install --only-binary=:all: -c /tmp/requirements-runtime.txt onnx==1.23.2 optuna==5.1.0
 USER 10001:10001
 CMD ["dmpc", "train", "--help"]
 

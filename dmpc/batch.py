@@ -36,7 +36,7 @@ from dmpc.plant import make_plant
 from dmpc.problem import TRIALS, _full_cost_sx, _others_sx, _own_cost_sx
 from dmpc.scenarios import Scenario
 
-CHUNKS = (64, 16, 4, 1)  # columns per native call; a count is split greedily into these
+CHUNKS = (64, 8, 1)  # columns per native call; a count is split greedily into these
 
 
 class _Mapped:
@@ -56,7 +56,7 @@ class _Mapped:
             fn = self.fn
             if size > 1:
                 ins = [ca.MX.sym(fn.name_in(i), fn.size1_in(i), fn.size2_in(i) * size) for i in range(fn.n_in())]
-                fn = ca.Function(f"{fn.name()}_k{size}", ins, fn.map(size)(*ins))
+                fn = ca.Function(f"{fn.name()}_k{size}", ins, fn.map(size).call(ins))
             self._compiled[size] = Compiled(fn)
         return self._compiled[size]
 
@@ -119,7 +119,22 @@ except ImportError:  # pragma: no cover - a numpy without it: one call per membe
 
 
 def _failed(chol: np.ndarray) -> np.ndarray:
-    return np.isnan(chol).any(axis=(1, 2))
+    return np.isnan(chol[:, -1, -1])  # a failed member is NaN throughout, a factor's corner is sqrt(> 0)
+
+
+def _factor_where(hess: np.ndarray, chol: np.ndarray, members: np.ndarray, tau: np.ndarray | None) -> np.ndarray:
+    """Factors hess[members] (+ tau I) into chol[members]; returns the members that failed."""
+    everyone = members.size == len(hess)
+    h = hess if everyone else hess[members]
+    if tau is not None:
+        h = h + tau[:, None, None] * np.eye(hess.shape[1])
+    got = _cholesky_or_nan(h)
+    bad = _failed(got)
+    if everyone and not bad.any():
+        chol[...] = got
+    else:
+        chol[members[~bad]] = got[~bad]
+    return members[bad]
 
 
 def positive_definite_batch(hess: np.ndarray, floor: float = 1e-10, margin: float = 0.0) -> np.ndarray:
@@ -127,21 +142,20 @@ def positive_definite_batch(hess: np.ndarray, floor: float = 1e-10, margin: floa
     diag = hess.diagonal(0, 1, 2)
     top = np.abs(diag).max(axis=1)
     scale = np.where(top > 1.0, top, 1.0)  # max(1.0, top), NaN handled like Python's max
-    chol = np.full_like(hess, np.nan)
+    chol = np.empty_like(hess)
     first = diag.min(axis=1) > 0
+    shift = np.flatnonzero(~first)
     if first.any():
-        chol[first] = _cholesky_or_nan(hess[first])
-    shift = np.flatnonzero(_failed(chol))
+        shift = np.sort(np.concatenate([shift, _factor_where(hess, chol, np.flatnonzero(first), None)]))
     if shift.size:
-        lam = -np.linalg.eigvalsh(hess[shift])[:, 0]
+        lam = -np.linalg.eigvalsh(hess if shift.size == len(hess) else hess[shift])[:, 0]
         tau = (1 + margin) * np.where(lam > 0.0, lam, 0.0) + floor * scale[shift]
-        eye = np.eye(hess.shape[1])
         for _ in range(2000):  # rounding can leave a shifted matrix a hair short of positive definite
-            chol[shift] = _cholesky_or_nan(hess[shift] + tau[:, None, None] * eye)
-            bad = _failed(chol[shift])
-            if not bad.any():
+            left = _factor_where(hess, chol, shift, tau)
+            if not left.size:
                 break
-            shift, tau = shift[bad], 2 * tau[bad]
+            tau = 2 * tau[np.isin(shift, left)]
+            shift = left
         else:
             raise np.linalg.LinAlgError("no shift makes the Hessian positive definite (NaN in it?)")
     return chol
@@ -157,8 +171,14 @@ def newton_directions(grad: np.ndarray, hess: np.ndarray, lower: np.ndarray, upp
     d = -grad.copy()
     free = ~held
     counts = free.sum(axis=1)
+    full = grad.shape[1]
     for m in np.unique(counts[counts > 0]):  # one stack per size of the free set
         rows = np.flatnonzero(counts == m)
+        if m == full:  # nothing held (the common case near the goal): no gather
+            a, g = (hess, grad) if rows.size == len(grad) else (hess[rows], grad[rows])
+            chol = positive_definite_batch(a)
+            d[rows] = -np.linalg.solve(chol.transpose(0, 2, 1), np.linalg.solve(chol, g[:, :, None]))[:, :, 0]
+            continue
         idx = np.nonzero(free[rows])[1].reshape(len(rows), m)  # (G, m) free positions, ascending
         chol = positive_definite_batch(hess[rows[:, None, None], idx[:, :, None], idx[:, None, :]])
         g = grad[rows[:, None], idx][:, :, None]  # (G, m, 1)
@@ -174,11 +194,11 @@ class _Team:
     """S scenarios of N agents: views (S, N, N, H, 2) [scenario, holder, block], books, plants."""
 
     def __init__(self, scenarios: Sequence[Scenario], horizon: int, solver: SolverConfig, box: InputBox,
-                 plant: str, weights: CostWeights = CostWeights(), dt: float = DT_S):
+                 plant: str):
         self.s, self.n, self.h = len(scenarios), scenarios[0].agents, horizon
         s, n, h = self.s, self.n, self.h
         self.cfg = solver
-        self.kern = _kernels(n, h, weights, dt)
+        self.kern = _kernels(n, h, CostWeights(), DT_S)  # FormationProblem's defaults, as in simulate
         self.goals = np.stack([sc.goal for sc in scenarios]).astype(float)  # (S, 3)
         self.forms = np.stack([sc.formation for sc in scenarios]).astype(float)  # (S, N, 2)
         self.upper = np.tile(box.upper, h)  # (2H,)
@@ -209,7 +229,7 @@ class _Team:
         cost, grad = cost[:, 0, 0], grad[:, 0]
         lower = -self.upper
         if cfg.direction == "newton":
-            d = newton_directions(grad, hess_t.transpose(0, 2, 1), lower, self.upper, own)
+            d = newton_directions(grad, np.ascontiguousarray(hess_t.transpose(0, 2, 1)), lower, self.upper, own)
         else:
             d = -grad
         out = own.copy()
@@ -430,7 +450,7 @@ class _Exchange:
 
     def _best(self, t: int) -> np.ndarray:
         """Returns the book's plans, those meant for an earlier step shifted to t (PlanBook.best)."""
-        steps = np.clip(t - self.book_t, 0, self.h)
+        steps = np.where(self.book_key >= 0, np.clip(t - self.book_t, 0, self.h), 0)
         if not steps.any():
             return self.book
         idx = np.minimum(np.arange(self.h) + steps[..., None], self.h - 1)  # (S, N, N, H)
@@ -500,5 +520,6 @@ if __name__ == "__main__":
     t1 = time.perf_counter()
     alone = [simulate(sc, duration_s=10.0) for sc in batch]
     t2 = time.perf_counter()
-    same = all(np.array_equal(a.poses, b.poses) and np.array_equal(a.values, b.values) for a, b in zip(together, alone))
+    same = all(np.array_equal(a.poses, b.poses) and np.array_equal(a.values, b.values)
+               for a, b in zip(together, alone, strict=True))
     print(f"8 scenarios N=4 10 s: batched {t1 - t0:.1f} s, one at a time {t2 - t1:.1f} s, identical={same}")

@@ -28,6 +28,7 @@ from dmpc.formation import InputBox
 
 LEARNED = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
 FORMAT = "dmpc-codec/1"
+DEFAULT_POLICY = "sender-exact"
 
 
 def default_models_dir() -> Path:
@@ -68,6 +69,9 @@ def _session(model: bytes | str):
     so.inter_op_num_threads = 1
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    # The arena's bookkeeping costs more than plain malloc for these tiny tensors: without it the
+    # unrolled LSTM decoders run about 20 % faster (measured in services/codec_trainer/bench.py).
+    so.enable_cpu_mem_arena = False
     so.log_severity_level = 3
     return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
 
@@ -76,6 +80,8 @@ class OnnxCodec:
     """A learned codec from a bundle: float32 latents of size 10, plans normalised by the input box."""
 
     latent_dtype = np.dtype("<f4")
+    # What an agent uses for its own candidate (DESIGN section 4); docs/CODECS.md has the measurement.
+    default_policy = DEFAULT_POLICY
 
     def __init__(self, bundle: Path, box: InputBox | None = None):
         self.bundle, self.box = Path(bundle), box or InputBox()

@@ -1,6 +1,6 @@
 """Benchmark of the swarm's wire: plan latency agent-to-agent through a Zenoh router, bytes per plan message.
 
-    nice .venv/bin/python -m services.bench_swarm --messages 500
+    nice .venv/bin/python -m services.bench_swarm --messages 500 [--models build/models-quick]
 
 Prints Markdown rows for BENCHMARKS.md. Latency: a router process on loopback, two client sessions
 (sender and receiver); each message is a real plan: codec.encode (batch 1) -> Plan -> wire.encode
@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -27,12 +28,12 @@ from schemas.messages import Plan
 from services.swarm import REPO, free_port, wait_for_port
 
 
-def loadable_codecs() -> list:
+def loadable_codecs(models: Path | None = None) -> list:
     """Returns every codec that `make_codec` can load here (`none` first)."""
     out = []
     for name in codec_names():
         try:
-            out.append(make_codec(name))
+            out.append(make_codec(name, models_dir=models))
         except CodecError:
             continue
     return sorted(out, key=lambda c: (c.name != "none", c.name))
@@ -83,9 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     """Prints the Markdown rows; returns the exit code."""
     p = argparse.ArgumentParser(prog="python -m services.bench_swarm", description=__doc__.splitlines()[0])
     p.add_argument("--messages", type=int, default=500, help="plans per codec for the latency (bounded)")
+    p.add_argument("--models", type=Path, default=None, help="folder of codec bundles (default: models/)")
     p.add_argument("--gap-ms", type=float, default=2.0, help="pause between plans")
     args = p.parse_args(argv)
-    codecs = loadable_codecs()
+    codecs = loadable_codecs(args.models)
     print("| codec | H | latent | wire bytes per plan message |")
     print("|---|---|---|---|")
     for codec in codecs:

@@ -3,15 +3,18 @@
     dmpc reproduce table-h20 --scenarios 5          # quick look
     dmpc reproduce all                              # the paper's scale, then docs/RESULTS.md
 
-NAME is table-h20 | table-horizons | cdf-y | table-channel | all. Every finished run is appended
-to results/<NAME>/runs.jsonl at once, so a rerun continues where the last one stopped (a crash
-loses only the runs in flight). Tables are written as CSV and Markdown, figures as PNG.
+NAME is table-h20 | table-horizons | cdf-y | table-channel | all. Runs that share everything but
+the scenario seed go through the batched engine together (dmpc.batch, up to BATCH_SCENARIOS at a
+time; each run equals its `dmpc simulate` run). Every finished batch's runs are appended to
+results/<NAME>/runs.jsonl at once, so a rerun continues where the last one stopped (a crash
+loses only the batches in flight). Tables are written as CSV and Markdown, figures as PNG.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import sys
 from dataclasses import asdict, dataclass
@@ -126,6 +129,53 @@ def run_job(job: Job) -> dict:
             "plan_bytes": size, "wall_seconds": res.wall_seconds}
 
 
+BATCH_SCENARIOS = 50  # scenarios per batched run: enough to amortise the Python around each native call
+
+
+def _batch_key(job: Job) -> tuple:
+    return (job.experiment, job.codec, job.agents, job.horizon, job.iterations, job.channel, job.duration_s,
+            job.half_width_m)
+
+
+def batches(jobs: list[Job], size: int = BATCH_SCENARIOS) -> list[list[Job]]:
+    """Returns the jobs in batches of at most `size` that differ only in the seed, costliest first."""
+    groups: dict[tuple, list[Job]] = {}
+    for job in jobs:
+        groups.setdefault(_batch_key(job), []).append(job)
+    out = []
+    for group in groups.values():
+        parts = math.ceil(len(group) / size)
+        step = math.ceil(len(group) / parts)  # equal parts: 120 runs are 60 + 60, not 100 + 20
+        out += [group[k : k + step] for k in range(0, len(group), step)]
+    return sorted(out, key=lambda b: -len(b) * b[0].agents * b[0].duration_s * b[0].iterations)
+
+
+def run_batch(jobs: list[Job]) -> list[dict]:
+    """Returns the records of jobs sharing all but the seed, run in lockstep (in a worker process)."""
+    from dmpc.agent import SolverConfig
+    from dmpc.batch import simulate_batch
+    from dmpc.channel import parse_channel
+    from dmpc.codec import make_codec
+    from dmpc.scenarios import test_scenario
+    from services.runs import plan_bytes
+
+    first = jobs[0]
+    if any(_batch_key(j) != _batch_key(first) for j in jobs):
+        raise ValueError("run_batch: the jobs of a batch may differ in the seed only")
+    if first.codec not in _CODEC_CACHE:
+        _CODEC_CACHE[first.codec] = make_codec(first.codec)
+    codec = _CODEC_CACHE[first.codec]
+    size = plan_bytes(codec.name, codec.latent_size(first.horizon), codec.latent_dtype)
+    solver = SolverConfig(iterations_per_step=first.iterations, policy=getattr(codec, "default_policy", "sender-exact"))
+    scenarios = [test_scenario(j.agents, j.seed, half_width_m=j.half_width_m) for j in jobs]
+    channels = [parse_channel(j.channel, seed=j.seed) for j in jobs]
+    results = simulate_batch(scenarios, first.horizon, first.duration_s, solver, codec, channels,
+                             plan_bytes=lambda _: size)
+    return [{**asdict(j), "final_cost": res.final_cost, "final_y_error": res.final_y_error_m,
+             "info_received": float(res.outcomes.in_time.sum() / max(res.outcomes.expected.sum(), 1)),
+             "plan_bytes": size, "wall_seconds": res.wall_seconds} for j, res in zip(jobs, results, strict=True)]
+
+
 def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]:
     """Returns the records of all jobs, running only those not in `log` yet (resumable)."""
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -141,21 +191,25 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go ({workers} workers)",
           file=sys.stderr)
     progress = Progress(label)
+    parts = batches(todo, min(BATCH_SCENARIOS, max(1, math.ceil(len(todo) / max(workers, 1)))))
+    finished = 0
     with open(log, "a") as f:
-        if workers > 1 and len(todo) > 1:
-            with mp.get_context("spawn").Pool(workers) as pool:
-                for k, rec in enumerate(pool.imap_unordered(run_job, todo)):
-                    f.write(json.dumps(rec) + "\n")
-                    f.flush()
-                    done[Job(**{x: rec[x] for x in Job.__dataclass_fields__}).key] = rec
-                    progress(k, len(todo))
+        if workers > 1 and len(parts) > 1:
+            pool = mp.get_context("spawn").Pool(min(workers, len(parts)))
+            results = pool.imap_unordered(run_batch, parts)
         else:
-            for k, job in enumerate(todo):
-                rec = run_job(job)
-                f.write(json.dumps(rec) + "\n")
+            pool, results = None, map(run_batch, parts)
+        try:
+            for recs in results:
+                for rec in recs:
+                    f.write(json.dumps(rec) + "\n")
+                    done[Job(**{x: rec[x] for x in Job.__dataclass_fields__}).key] = rec
                 f.flush()
-                done[job.key] = rec
-                progress(k, len(todo))
+                finished += len(recs)
+                progress(finished - 1, len(todo))
+        finally:
+            if pool is not None:
+                pool.terminate()
     return [done[j.key] for j in jobs]
 
 

@@ -588,7 +588,10 @@ def test_runtime_image_has_no_torch_and_runs_as_a_user():
     assert any("torch==2.13.0" in line for line in stages["trainer"]["lines"])
     users = [line.split()[1] for line in lines if line.startswith("USER")]
     assert users and users[-1].split(":")[0] not in ("0", "root"), "runtime must not run as root"
-    assert any(line.startswith("HEALTHCHECK") for line in lines)
+    (health,) = [line for line in lines if line.startswith("HEALTHCHECK")]
+    command = json.loads(health.split(" CMD ", 1)[1])
+    assert command[:2] == ["python", "-c"]
+    compile(command[2], "Dockerfile:HEALTHCHECK", "exec")
     assert any("gcc" in line for line in lines), "dmpc/compiled.py needs a C compiler at run time"
 
 

@@ -53,10 +53,13 @@ def test_inbox_prefers_this_iteration_then_a_later_one_then_the_last():
 
 def test_inbox_late_stale_and_far_future():
     inbox = Inbox(0, 2)
+    assert inbox.offer(1, 30, 0, _plan(1)) == "pending"  # joined late: not anchored yet
     inbox.close(0, 0)
+    assert inbox.counts[(1, "invalid")] == 1 and not inbox.pending  # anchored at t = 0: step 30 was a lie
     assert inbox.offer(1, 0, 0, _plan(1)) == "late"  # after its iteration closed: kept as last information
     assert inbox.offer(1, 0, 0, _plan(1)) == "stale"  # the same plan again (a replay or a republish)
     assert inbox.offer(1, 50, 0, _plan(1)) == "invalid"  # nobody honest is 50 steps ahead
+    assert inbox.counts[(1, "invalid")] == 2
     for t in range(1, 5):
         inbox.close(t, 0)
     assert inbox.offer(1, 1, 0, _plan(1)) == "stale"  # steps old
@@ -78,19 +81,33 @@ def _poses(run_dir, agents: int) -> tuple[np.ndarray, np.ndarray]:
     return poses, cols["value"].reshape(-1, agents)[:, 0]
 
 
-def _learned_codec():
+def _learned_codec(tmp_path):
+    """Returns (codec, models dir) of `shred`: the shipped models/, else the codecs' quick build (copied)."""
+    import shutil
+
+    from services.swarm import REPO
+
     try:
-        return make_codec("shred")
+        return make_codec("shred"), None
     except CodecError as err:
-        pytest.skip(f"no learned codec loads here: {err}")
+        reason = str(err)
+    quick = REPO / "build" / "models-quick" / "shred"
+    if quick.is_dir():
+        shutil.copytree(quick, tmp_path / "models" / "shred")  # a private copy: a rebuild cannot race us
+        try:
+            return make_codec("shred", models_dir=tmp_path / "models"), tmp_path / "models"
+        except CodecError as err:
+            reason += f"; build/models-quick: {err}"
+    pytest.skip(f"no learned codec loads here: {reason}")
 
 
 @pytest.mark.parametrize("codec_name", ["none", "dct10", "shred"])
 def test_sync_swarm_equals_simulate(tmp_path, codec_name):
-    """`dct10` is a lossy baseline (no training needed); `shred` the learned codec, when shipped."""
-    codec = _learned_codec() if codec_name == "shred" else make_codec(codec_name)
+    """`dct10` is a lossy baseline (no training needed); `shred` the learned codec, when there is a bundle."""
+    codec, models = _learned_codec(tmp_path) if codec_name == "shred" else (make_codec(codec_name), None)
     policy = getattr(codec, "default_policy", "sender-exact")
-    summary, _ = _run(tmp_path, codec_name, agents=3, duration_s=10.0, codec=codec_name, mode="sync")
+    summary, _ = _run(tmp_path, codec_name, agents=3, duration_s=10.0, codec=codec_name, mode="sync",
+                      models=str(models) if models else None)
     reference = simulate(test_scenario(3, 0), horizon=20, duration_s=10.0, solver=SolverConfig(policy=policy),
                          codec=codec)
     poses, values = _poses(tmp_path / codec_name, 3)
@@ -257,3 +274,35 @@ def test_agent_fetches_its_codec_from_the_codec_server(tmp_path):
         for proc in reversed(procs):
             proc.terminate()
             proc.wait(timeout=10)
+
+
+def test_services_play_run_after_run_and_each_run_gets_its_record(tmp_path):
+    import subprocess
+    import sys
+
+    from services.swarm import REPO, free_port, wait_for_port
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--swarm", "multi", "--connect", endpoint, "--no-multicast-scouting", "--metrics-port", "0"]
+    procs = {"router": subprocess.Popen([sys.executable, "-m", "services.router", "--listen", endpoint], cwd=REPO)}
+    try:
+        assert wait_for_port(port, 15.0)
+        procs["metrics"] = subprocess.Popen([sys.executable, "-m", "services.metrics", *common, "--runs", "2",
+                                             "--out", str(tmp_path / "runs")], cwd=REPO)
+        for i in range(2):
+            procs[f"agent-{i}"] = subprocess.Popen([sys.executable, "-m", "services.agent", *common, "--runs", "2",
+                                                    "--agent-id", str(i), "--agents", "2"], cwd=REPO)
+        procs["simulator"] = subprocess.Popen([sys.executable, "-m", "services.simulator", *common, "--agents", "2",
+                                               "--duration-s", "2", "--runs", "2", "--run-id", "r",
+                                               "--wait-for-metrics"], cwd=REPO)
+        for name in ("simulator", "metrics", "agent-0", "agent-1"):
+            assert procs[name].wait(timeout=120) == 0, name
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait(timeout=10)
+    for run_id in ("r-0", "r-1"):
+        summary = json.loads((tmp_path / "runs" / run_id / "summary.json").read_text())
+        assert summary["run_id"] == run_id and summary["reason"] == "finished" and summary["steps"] == 8

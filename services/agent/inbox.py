@@ -39,8 +39,10 @@ class Inbox:
         """Takes a valid plan of `peer`; returns its outcome now: `pending` (counted when used), `late` or `stale`."""
         if (peer, t, p) in self.seen or t < self.closed[0] - 1:
             return self._count(peer, "stale")
-        if t > max(self.closed[0], 0) + 1 or ((t, p) > self.closed and len(self.pending) >= MAX_PENDING):
-            return self._count(peer, "invalid")  # more than a step ahead: no honest agent is there yet
+        # More than a step ahead: no honest agent is there yet. (Before the first close any step goes:
+        # an agent that joins a run late anchors at the first iteration it closes.)
+        if (self.closed[0] >= 0 and t > self.closed[0] + 1) or ((t, p) > self.closed and len(self.pending) >= MAX_PENDING):
+            return self._count(peer, "invalid")
         self.seen.add((peer, t, p))
         if (t, p) > self.closed:
             self.pending.setdefault((t, p), {})[peer] = plan
@@ -80,6 +82,9 @@ class Inbox:
             for peer in self.pending.pop(key):
                 if key < (t, p):  # an iteration this agent skipped: it arrived but was never used in time
                     self._count(peer, "late")
+        for key in [k for k in self.pending if k[0] > t + 1]:  # offered before anchoring, too far ahead
+            for peer in self.pending.pop(key):
+                self._count(peer, "invalid")
         self.seen = {s for s in self.seen if s[1] >= t - 1}
         return self.book.best(t)
 

@@ -176,8 +176,8 @@ class AgentNode:
         if kind == "plan":
             self._receive_plan(event[1])
         elif kind == "invalid":
-            peer = event[1]
-            self.inbox.invalid(peer if self._peer_label(peer) != "unknown" else "unknown")
+            label = self._peer_label(event[1])
+            self.inbox.invalid(event[1] if label != "unknown" else label)
             self.log.debug("invalid plan: %s", event[2])
         elif kind == "alive":
             (self.alive.add if event[2] else self.alive.discard)(event[1])
@@ -287,9 +287,11 @@ class AgentNode:
                 if self.run is None or self.stop_seen:
                     self._wait_event(time.monotonic() + 0.2)
                     continue
-                self.play(self.run)
+                run = self.run
+                self.play(run)
                 done += 1
-                self.run = None
+                if self.run is run:  # else a new run came in meanwhile: play it next
+                    self.run = None
                 if self.config.runs and done >= self.config.runs:
                     break
         finally:

@@ -32,6 +32,7 @@ def median_us(fn, calls: int) -> float:
 
 
 def plans(batch: int, horizon: int) -> np.ndarray:
+    """Returns smooth test plans (B, H, 2) inside the box."""
     t = np.linspace(0, 1, horizon)[None, :, None]
     return 0.5 * np.cos(np.pi * t + np.arange(batch)[:, None, None] * 0.3 + np.array([0.0, 1.0]))
 
@@ -63,6 +64,7 @@ def rows(names: list[str], calls: int) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Returns the exit code after printing the Markdown rows."""
     p = argparse.ArgumentParser(prog="bench", description="codec timings and wire sizes as Markdown rows")
     p.add_argument("--codecs", default=None, help="comma-separated (default: every registered codec)")
     p.add_argument("--calls", type=int, default=2000)

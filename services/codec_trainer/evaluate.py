@@ -2,6 +2,7 @@
 
     python -m services.codec_trainer.evaluate --codecs none,shred,lstm-fflh --agents 2,3,4 --seeds 20
     python -m services.codec_trainer.evaluate --table          # Markdown tables from the stored runs
+    python -m services.codec_trainer.evaluate --val-mse        # reconstruction MSE on the validation split
 
 Each run is `dmpc.closed_loop.simulate(test_scenario(N, seed), H = 20, p_bar = 3, 200 s, kinematic
 plant, ideal channel)`; results are appended to a JSON-lines file, one line per run, so an
@@ -49,7 +50,7 @@ def _done(path: Path) -> set[tuple]:
 
 def study(codecs: list[str], agents: list[int], seeds: int, policies: list[str], duration_s: float, horizon: int,
           workers: int, path: Path) -> None:
-    """Runs every missing (codec, N, seed, policy) combination and appends the results to `path`."""
+    """Returns nothing; runs every missing (codec, N, seed, policy) combination, appending to `path`."""
     done = _done(path)
     jobs = [(c, n, s, p, duration_s, horizon) for s in range(seeds) for n in agents for c in codecs for p in policies]
     jobs = [j for j in jobs if j not in done]
@@ -85,7 +86,35 @@ def table(path: Path, policy: str = "sender-exact") -> str:
     return "\n".join(lines)
 
 
+def validation_mse(work: Path, codecs: list[str], count: int = 20_000) -> str:
+    """Returns a Markdown table of each codec's MSE (plans / box) on the build's validation split, per H."""
+    from dmpc.codec import CodecError, make_codec
+    from services.codec_trainer.config import TrainConfig
+    from services.codec_trainer.record import load
+    from services.codec_trainer.train import codec_data
+
+    plans, _, _ = load(work / "plans.npz")
+    val = codec_data("lstm-fflh", plans, [1.0, 1.0], TrainConfig()).val  # the same split for every codec
+    lines = ["| codec | " + " | ".join(f"MSE H={h}" for h in sorted(val)) + " |", "|---|" + "---|" * len(val)]
+    for name in codecs:
+        cells = []
+        try:
+            codec = make_codec(name)
+        except CodecError:
+            continue
+        for h in sorted(val):
+            x = val[h][:count].astype(np.float64)
+            if not codec.supports(h):
+                cells.append("-")
+                continue
+            rebuilt = np.concatenate([codec.decode(codec.encode(x[k:k + 512]), h) for k in range(0, len(x), 512)])
+            cells.append(f"{np.mean((rebuilt - x) ** 2):.2e}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Returns the exit code after running the study or printing a table."""
     p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0])
     p.add_argument("--codecs", default="none,f32,f16,dct10,pca10,shred,ae,cell-lstm,lstmp,lstm-ffl,lstm-fflh")
     p.add_argument("--agents", default="2,3,4")
@@ -96,9 +125,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--table", action="store_true", help="print the tables and exit")
+    p.add_argument("--val-mse", action="store_true", help="print the validation-split MSE per codec and exit")
+    p.add_argument("--work", type=Path, default=Path("build/codec_trainer"), help="the build's work folder")
     args = p.parse_args(argv)
     if args.table:
         print(table(args.results))
+        return 0
+    if args.val_mse:
+        print(validation_mse(args.work, args.codecs.split(",")))
         return 0
     study(args.codecs.split(","), [int(n) for n in args.agents.split(",")], args.seeds, args.policies.split(","),
           args.duration, args.horizon, args.workers, args.results)

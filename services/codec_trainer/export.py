@@ -221,6 +221,7 @@ def session(model_bytes: bytes) -> ort.InferenceSession:
     so.inter_op_num_threads = 1
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.enable_cpu_mem_arena = False
     return ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
 
 

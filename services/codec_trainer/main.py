@@ -28,7 +28,7 @@ class _UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
+    def error(self, message: str):  # one line instead of argparse's usage + exit
         raise _UsageError(f"{self.prog}: {message}")
 
 

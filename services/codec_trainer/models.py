@@ -44,14 +44,17 @@ class Arch:
 
     @property
     def hidden(self) -> int:
+        """Returns the LSTM state size."""
         # Cell + output sent together: 8 + 2; one state sent alone: 10 (paper section 4).
         return 8 if self.name in ("lstmp", "lstm-ffl") else LATENT
 
     @property
     def proj(self) -> int:
+        """Returns the projection size (LSTMP) or 0."""
         return 2 if self.name == "lstmp" else 0
 
     def to_dict(self) -> dict:
+        """Returns the constructor arguments as a JSON-ready dict."""
         return asdict(self)
 
 
@@ -78,7 +81,8 @@ class StackedCell(nn.Module):
             if proj:
                 self.w_hr.append(nn.Parameter(torch.empty(proj, hidden).uniform_(-k, k)))  # (p, n)
 
-    def forward(self, x: torch.Tensor, h: list[torch.Tensor], c: list[torch.Tensor]):
+    def forward(self, x: torch.Tensor, h: list[torch.Tensor],
+                c: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
         """Returns the top layer's output (B, rec) and the new states; x (B, in), h[l] (B, rec), c[l] (B, n)."""
         h, c = list(h), list(c)
         for layer in range(self.layers):
@@ -145,7 +149,7 @@ class Codec(nn.Module):
             return torch.cat([c, h], dim=1)  # (B, 8 + 2)
         return torch.cat([c, self.enc_ffl(self.act(h))], dim=1)  # lstm-ffl: (B, 8 + 2)
 
-    def initial(self, z: torch.Tensor):
+    def initial(self, z: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
         """Returns the decoder's first input u_0 (B, 2) and initial states from latents z (B, 10)."""
         a, n, rec = self.arch, self.arch.hidden, self.arch.proj or self.arch.hidden
         b = len(z)
@@ -184,6 +188,7 @@ class Codec(nn.Module):
         return torch.stack(outs[::-1], dim=1)  # reverse order -> time order (B, H, 2)
 
     def forward(self, plans: torch.Tensor) -> torch.Tensor:
+        """Returns the reconstruction (B, H, 2) of normalised plans (B, H, 2)."""
         return self.decode(self.encode(plans), plans.shape[1])
 
 

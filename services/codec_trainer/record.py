@@ -97,6 +97,7 @@ def load(path: Path) -> tuple[dict[int, np.ndarray], str, dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Returns the exit code after recording to --out."""
     p = argparse.ArgumentParser(prog="record", description="record codec training data")
     p.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main)
     p.add_argument("--extra", type=int, default=RecordConfig().scenarios_per_extra_horizon)

@@ -44,6 +44,7 @@ class CodecServer:
             self.log.info("served %s to %s", ",".join(hits), asked)
 
     def close(self) -> None:
+        """Returns nothing; undeclares the queryable."""
         self.queryable.undeclare()
 
 

@@ -46,6 +46,7 @@ class Data:
     val: Split
 
     def size(self) -> int:
+        """Returns the number of training sequences."""
         return sum(len(v) for v in self.train.values())
 
 

@@ -46,6 +46,9 @@ class MetricsNode:
         self.record: RunRecord | None = None
         self.last_t = -1
         self.run_over = False
+        self.stop_msg: RunControl | None = None  # the current run's stop message, once it came
+        self.stop_at: float | None = None  # when the grace period for the last statistics ends
+        self.done = 0  # runs recorded
         swarm = config.swarm
         self.subs = [
             session.declare_subscriber(keys.run_key(swarm), self._on_run),
@@ -76,8 +79,8 @@ class MetricsNode:
         ident = keys.last_segment(str(sample.key_expr))
         self.events.put(("alive", ident, sample.kind == zenoh.SampleKind.PUT))
 
-    def _handle(self, event: tuple) -> RunControl | None:
-        """Handles one event; returns the stop message if it ended the current run."""
+    def _handle(self, event: tuple) -> None:
+        """Handles one event (a stop message starts the grace period for the last statistics)."""
         kind, rec = event[0], self.record
         if kind == "alive":
             _, ident, up = event
@@ -94,14 +97,16 @@ class MetricsNode:
         elif kind == "run":
             msg: RunControl = event[1]
             if msg.command == "start" and (rec is None or rec.start.run_id != msg.run_id):
-                if rec:
-                    self._finish(None)
+                if rec:  # the next run begins: the previous one ends now, with its stop message if it came
+                    self._close_run()
+                if self.config.runs and self.done >= self.config.runs:
+                    return
                 folder = self.config.out if self.config.flat else self.config.out / msg.run_id
                 self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
                 self.log.info("recording run %s into %s", msg.run_id, folder)
             elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id:
                 self.run_over = True
-                return msg
+                self.stop_msg, self.stop_at = msg, time.monotonic() + STATS_GRACE_S
         elif kind == "step" and rec and event[1].run_id == rec.start.run_id:
             step: StepRecord = event[1]
             rec.step(step)
@@ -113,37 +118,31 @@ class MetricsNode:
             expected = sum(s.expected for s in rec.latest.values())
             in_time = sum(s.in_time for s in rec.latest.values())
             SWARM_INFO_RECEIVED.set(in_time / expected if expected else 1.0)
-        return None
 
-    def _finish(self, stop: RunControl | None) -> dict:
+    def _close_run(self) -> dict:
+        """Writes the current run's summary (with its stop message, if one came); returns it."""
+        stop = self.stop_msg
         summary = self.record.finish(stop)
         SWARM_RUNS.labels(stop.reason if stop else "unfinished").inc()
         self.log.info("run %s recorded: %d steps, info received %.3f", summary["run_id"], summary["steps"],
                       summary["info_received"])
-        self.record = None
+        self.record, self.stop_msg, self.stop_at = None, None, None
+        self.done += 1
         return summary
 
     def serve(self) -> int:
         """Records runs until `runs` are done or the process is stopped; returns the exit code."""
-        done = 0
-        stop_at: float | None = None
-        stop_msg: RunControl | None = None
         while not self.stopping.is_set():
             try:
-                event = self.events.get(timeout=0.1)
-                ended = self._handle(event)
-                if ended is not None:
-                    stop_msg, stop_at = ended, time.monotonic() + STATS_GRACE_S
+                self._handle(self.events.get(timeout=0.1))
             except queue.Empty:
                 pass
-            if stop_at is not None and time.monotonic() >= stop_at and self.record:
-                self._finish(stop_msg)
-                stop_at, stop_msg = None, None
-                done += 1
-                if self.config.runs and done >= self.config.runs:
-                    return 0
+            if self.stop_at is not None and time.monotonic() >= self.stop_at and self.record:
+                self._close_run()
+            if self.config.runs and self.done >= self.config.runs:
+                return 0
         if self.record:  # stopped in the middle of a run: keep what we have
-            self._finish(stop_msg)
+            self._close_run()
         return 0
 
 
@@ -160,7 +159,7 @@ def main(config: MetricsConfig) -> int:
             return node.serve()
         except KeyboardInterrupt:
             if node.record:
-                node._finish(None)
+                node._close_run()
             return 130
         finally:
             token.undeclare()

@@ -46,6 +46,7 @@ class SimulatorNode:
         self.alive: dict[str, set[int]] = {"agent": set(), "metrics": set()}
         self.lost: list[tuple[int, int]] = []  # (agent, step) of agents that vanished during a run
         self.t = -1
+        self.invalid_inputs = 0
         swarm = config.swarm
         self.state_pub = session.declare_publisher(keys.state_key(swarm), express=True,
                                                    congestion_control=zenoh.CongestionControl.BLOCK)
@@ -100,7 +101,8 @@ class SimulatorNode:
                         self.log.warning("agent %d vanished at step %d", ident, self.t)
                 return event
             if event[0] == "bad":
-                self.log.warning("dropped a malformed input: %s", event[1])
+                self.invalid_inputs += 1
+                self.log.debug("dropped a malformed input: %s", event[1])
                 continue
             return event
         return None
@@ -227,7 +229,8 @@ def main(config: SimulatorConfig) -> int:
                 if stop is None:
                     log.error("no agent alive after %.0f s; giving up", config.start_timeout_s)
                     return 1
-                log.info("run %s %s after %d steps; lost agents %s", run_id, stop.reason, stop.steps_done, stop.lost)
+                log.info("run %s %s after %d steps; lost agents %s; malformed inputs dropped: %d", run_id,
+                         stop.reason, stop.steps_done, stop.lost, node.invalid_inputs)
                 count += 1
             time.sleep(0.2)  # let the stop message leave before the session closes
         except KeyboardInterrupt:
