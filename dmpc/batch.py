@@ -37,6 +37,7 @@ from dmpc.problem import TRIALS, _full_cost_sx, _others_sx, _own_cost_sx
 from dmpc.scenarios import Scenario
 
 CHUNKS = (64, 8, 1)  # columns per native call; a count is split greedily into these
+VALUE_CHUNKS = (256, *CHUNKS)  # the cheap value functions: fewer calls, less Python per column
 
 
 class _Mapped:
@@ -46,8 +47,8 @@ class _Mapped:
     is exactly the memory of the column-major (rows, K cols) buffer the compiled code reads.
     """
 
-    def __init__(self, fn: ca.Function):
-        self.fn = fn
+    def __init__(self, fn: ca.Function, chunks: tuple[int, ...] = CHUNKS):
+        self.fn, self.chunks = fn, chunks
         self._out_shapes = [(fn.size2_out(i), fn.size1_out(i)) for i in range(fn.n_out())]
         self._compiled: dict[int, Compiled] = {}
 
@@ -65,11 +66,20 @@ class _Mapped:
         outs = [np.empty((k_all, *shape)) for shape in self._out_shapes]
         k = 0
         while k < k_all:
-            size = next(s for s in CHUNKS if s <= k_all - k)
-            args = [b[k : k + size].reshape(size * b.shape[1], b.shape[2]).T for b in blocks]
+            take = k_all - k
+            size = next(s for s in self.chunks if s <= take)
+            if size == 1 < take:  # one call padded with copies of the last block beats several single ones
+                size = self.chunks[-2]
+            take = min(take, size)
+            args = []
+            for b in blocks:
+                part = b[k : k + take]
+                if take < size:
+                    part = np.concatenate([part, np.repeat(part[-1:], size - take, axis=0)])
+                args.append(part.reshape(size * b.shape[1], b.shape[2]).T)
             for out, res in zip(outs, self._get(size)(*args), strict=True):
-                out[k : k + size] = res.T.reshape(size, *out.shape[1:])
-            k += size
+                out[k : k + take] = res.T.reshape(size, *out.shape[1:])[:take]
+            k += take
         return outs
 
 
@@ -89,13 +99,22 @@ def _kernels(agents: int, horizon: int, weights: CostWeights, dt: float) -> _Ker
     derivs = ca.Function(f"own_derivs_h{horizon}", args, [cost, grad, hess])
     value = ca.Function(f"own_value_h{horizon}", args, [cost])
     ins = [ca.MX.sym(derivs.name_in(i), *derivs.sparsity_in(i).shape) for i in range(derivs.n_in())]
-    c, g, h = derivs(*ins)  # a dense Hessian is written straight into its buffer
-    dense = ca.Function(f"batch_own_derivs_h{horizon}", ins, [c, g, ca.densify(h)])
+    c, g, h = derivs(*ins)
+    # Dense, so it is written straight into its buffer; transposed, so a block stack reads H[k, i, j].
+    dense = ca.Function(f"batch_own_derivs_h{horizon}", ins, [c, g, ca.densify(h).T])
     oargs, summary = _others_sx(agents, horizon, weights, dt)
     others = ca.Function(f"others_n{agents}_h{horizon}", oargs, [summary])
     fargs, full = _full_cost_sx(agents, horizon, weights, dt)
     team = ca.Function(f"value_n{agents}_h{horizon}", fargs, [full])
-    return _Kernels(_Mapped(others), _Mapped(dense), _Mapped(value), _Mapped(team))
+    return _Kernels(_Mapped(others), _Mapped(dense), _Mapped(value, VALUE_CHUNKS), _Mapped(team, VALUE_CHUNKS))
+
+
+def warm_up(agents: int, horizon: int = 20) -> None:
+    """Compiles (first time) and loads every mapped function for N agents, so timings exclude it."""
+    kern = _kernels(agents, horizon, CostWeights(), DT_S)
+    for mapped in (kern.others, kern.own_derivs, kern.own_value, kern.value):
+        for size in mapped.chunks:
+            mapped._get(size)
 
 
 # -- linear algebra on stacks, the same LAPACK calls as dmpc.agent on each member ---------------
@@ -122,47 +141,43 @@ def _failed(chol: np.ndarray) -> np.ndarray:
     return np.isnan(chol[:, -1, -1])  # a failed member is NaN throughout, a factor's corner is sqrt(> 0)
 
 
-def _factor_where(hess: np.ndarray, chol: np.ndarray, members: np.ndarray, tau: np.ndarray | None) -> np.ndarray:
-    """Factors hess[members] (+ tau I) into chol[members]; returns the members that failed."""
-    everyone = members.size == len(hess)
-    h = hess if everyone else hess[members]
-    if tau is not None:
-        h = h + tau[:, None, None] * np.eye(hess.shape[1])
-    got = _cholesky_or_nan(h)
-    bad = _failed(got)
-    if everyone and not bad.any():
-        chol[...] = got
-    else:
-        chol[members[~bad]] = got[~bad]
-    return members[bad]
-
-
 def positive_definite_batch(hess: np.ndarray, floor: float = 1e-10, margin: float = 0.0) -> np.ndarray:
     """Returns the Cholesky factors (G, m, m) of each hess + tau I, tau as in dmpc.agent.positive_definite."""
     diag = hess.diagonal(0, 1, 2)
     top = np.abs(diag).max(axis=1)
     scale = np.where(top > 1.0, top, 1.0)  # max(1.0, top), NaN handled like Python's max
-    chol = np.empty_like(hess)
     first = diag.min(axis=1) > 0
-    shift = np.flatnonzero(~first)
-    if first.any():
-        shift = np.sort(np.concatenate([shift, _factor_where(hess, chol, np.flatnonzero(first), None)]))
-    if shift.size:
-        lam = -np.linalg.eigvalsh(hess if shift.size == len(hess) else hess[shift])[:, 0]
-        tau = (1 + margin) * np.where(lam > 0.0, lam, 0.0) + floor * scale[shift]
-        for _ in range(2000):  # rounding can leave a shifted matrix a hair short of positive definite
-            left = _factor_where(hess, chol, shift, tau)
-            if not left.size:
-                break
-            tau = 2 * tau[np.isin(shift, left)]
-            shift = left
+    chol = None  # None: nobody factored yet (the usual case for own-block Hessians, see below)
+    if first.all():
+        chol = _cholesky_or_nan(hess)
+    elif first.any():
+        chol = np.full_like(hess, np.nan)
+        chol[first] = _cholesky_or_nan(hess[first])
+    shift = np.flatnonzero(~first) if chol is None else np.flatnonzero(_failed(chol))
+    if not shift.size:
+        return chol
+    # The last input enters J only through its own input cost; in an exact own block it stays exactly
+    # 0 (zero gradient and curvature, warm-started as a copy of itself), so the Hessian is singular
+    # and this eigvalsh (about 60 us at 2H = 40) is paid on nearly every own step.
+    h = hess if shift.size == len(hess) else hess[shift]
+    lam = -np.linalg.eigvalsh(h)[:, 0]
+    tau = (1 + margin) * np.where(lam > 0.0, lam, 0.0) + floor * scale[shift]
+    eye = np.eye(hess.shape[1])
+    for _ in range(2000):  # rounding can leave a shifted matrix a hair short of positive definite
+        got = _cholesky_or_nan(h + tau[:, None, None] * eye)
+        bad = _failed(got)
+        if chol is None:  # shift is every member, in order
+            chol = got
         else:
-            raise np.linalg.LinAlgError("no shift makes the Hessian positive definite (NaN in it?)")
-    return chol
+            chol[shift[~bad]] = got[~bad]
+        if not bad.any():
+            return chol
+        shift, tau, h = shift[bad], 2 * tau[bad], h[bad]
+    raise np.linalg.LinAlgError("no shift makes the Hessian positive definite (NaN in it?)")
 
 
 def newton_directions(grad: np.ndarray, hess: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                      u: np.ndarray) -> np.ndarray:
+                      u: np.ndarray, floor: float = 1e-10, margin: float = 0.0) -> np.ndarray:
     """Returns projected-Newton directions (K, 2H) for rows of grad, u (K, 2H) and hess (K, 2H, 2H)."""
     r = u - np.clip(u - grad, lower, upper)
     norm = np.sqrt(np.matmul(r[:, None, :], r[:, :, None])[:, 0, 0])  # the same ddot as np.linalg.norm
@@ -176,11 +191,11 @@ def newton_directions(grad: np.ndarray, hess: np.ndarray, lower: np.ndarray, upp
         rows = np.flatnonzero(counts == m)
         if m == full:  # nothing held (the common case near the goal): no gather
             a, g = (hess, grad) if rows.size == len(grad) else (hess[rows], grad[rows])
-            chol = positive_definite_batch(a)
+            chol = positive_definite_batch(a, floor, margin)
             d[rows] = -np.linalg.solve(chol.transpose(0, 2, 1), np.linalg.solve(chol, g[:, :, None]))[:, :, 0]
             continue
         idx = np.nonzero(free[rows])[1].reshape(len(rows), m)  # (G, m) free positions, ascending
-        chol = positive_definite_batch(hess[rows[:, None, None], idx[:, :, None], idx[:, None, :]])
+        chol = positive_definite_batch(hess[rows[:, None, None], idx[:, :, None], idx[:, None, :]], floor, margin)
         g = grad[rows[:, None], idx][:, :, None]  # (G, m, 1)
         step = np.linalg.solve(chol.transpose(0, 2, 1), np.linalg.solve(chol, g))[:, :, 0]
         d[rows[:, None], idx] = -step
@@ -225,11 +240,11 @@ class _Team:
         plans = self.views[:, ar[:, None], self.order].reshape(k, n, 2 * h)
         (summary,) = kern.others(zs, plans, goal, form)  # (K, H, 12)
         fixed = (self.poses.reshape(k, 1, 3), summary, goal, form[:, :1], np.full((k, 1, 1), float(n)))
-        cost, grad, hess_t = kern.own_derivs(fixed[0], own[:, None], *fixed[1:])
+        cost, grad, hess = kern.own_derivs(fixed[0], own[:, None], *fixed[1:])  # hess (K, 2H, 2H)
         cost, grad = cost[:, 0, 0], grad[:, 0]
         lower = -self.upper
         if cfg.direction == "newton":
-            d = newton_directions(grad, np.ascontiguousarray(hess_t.transpose(0, 2, 1)), lower, self.upper, own)
+            d = newton_directions(grad, hess, lower, self.upper, own, cfg.shift_floor, cfg.shift_margin)
         else:
             d = -grad
         out = own.copy()
@@ -249,7 +264,7 @@ class _Team:
             trials = np.clip(u[rows, None] + alphas[:, None] * d[rows, None], lower, upper)  # (R, TRIALS, 2H)
             decrease = cfg.armijo * np.matmul(trials - u[rows, None], grad[rows, :, None])[:, :, 0]
             bound = cost[rows, None] + np.minimum(decrease, 0.0)
-            # The first trial nearly always passes: value the rest only where it does not.
+            # Value the first trial everywhere, the other seven only where it fails (elsewhere they are not needed).
             values = np.full((len(rows), TRIALS), np.inf)
             values[:, 0] = self._own_values(rows, trials[:, 0], fixed)
             rest = np.flatnonzero(~(values[:, 0] <= bound[:, 0]))
@@ -367,7 +382,7 @@ class _Exchange:
     """Codec, channel and plan books of S scenarios: what each agent holds of each peer."""
 
     def __init__(self, s: int, n: int, horizon: int, codec: Codec, channels: list, policy: str, size: int,
-                 budget_s: float, iterations: int, codec_batch: bool):
+                 budget_s: float, iterations: int, codec_batch: bool | None):
         self.s, self.n, self.h = s, n, horizon
         self.codec, self.channels, self.policy, self.size = codec, channels, policy, size
         self.budget_s, self.iterations, self.codec_batch = budget_s, iterations, codec_batch
@@ -382,13 +397,21 @@ class _Exchange:
         self.outcomes = [Outcomes.zeros(n) for _ in range(s)]
 
     def codec_roundtrip(self, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Returns (rebuilt plans (K, H, 2), valid (K,)) for plans (K, H, 2), sent one message each."""
+        """Returns (rebuilt plans (K, H, 2), valid (K,)) for plans (K, H, 2), as if sent one message each."""
+        if self.codec_batch is False:
+            return self._one_by_one(plans)
+        try:
+            rebuilt = np.array(self.codec.decode(self.codec.encode(plans), self.h), dtype=float)
+        except CodecError:  # find which message is invalid, one at a time
+            return self._one_by_one(plans)
+        if self.codec_batch is None:  # auto: batch only if it rounds exactly as one message at a time does
+            alone = self._one_by_one(plans)
+            self.codec_batch = bool(alone[1].all() and np.array_equal(alone[0].view(np.int64), rebuilt.view(np.int64)))
+            return alone
+        return rebuilt, np.ones(len(plans), dtype=bool)
+
+    def _one_by_one(self, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         k = len(plans)
-        if self.codec_batch:
-            try:
-                return np.array(self.codec.decode(self.codec.encode(plans), self.h), dtype=float), np.ones(k, bool)
-            except CodecError:  # find which message is invalid, one at a time
-                pass
         rebuilt, valid = np.zeros((k, self.h, 2)), np.zeros(k, dtype=bool)
         for j, plan in enumerate(plans):
             try:
@@ -462,13 +485,15 @@ def simulate_batch(scenarios: Sequence[Scenario], horizon: int = 20, duration_s:
                    plant: str = "kinematic", box: InputBox | None = None,
                    plan_bytes: Callable[[int], int] | None = None,
                    on_step: Callable[[int, int, np.ndarray], None] | None = None,
-                   codec_batch: bool = True) -> list[SimulationResult]:
+                   codec_batch: bool | None = None) -> list[SimulationResult]:
     """Returns the closed-loop run of each scenario, equal to `simulate` run on it alone.
 
     All scenarios must have the same number of agents. channels: one channel object per scenario
     (a medium channel has state, so scenarios must not share one); None means ideal for all.
-    on_step(t, steps, values (S,)) reports progress. codec_batch encodes and decodes all plans of
-    an iteration in one call (exact for the numpy codecs; an ONNX codec may round differently with
+    on_step(t, steps, values (S,)) reports progress. codec_batch: encode and decode all plans of an
+    iteration in one call (True), one message at a time as `simulate` does (False), or None: batch
+    if the first iteration's batched round trip equals the one-at-a-time one bit for bit (it does for
+    the numpy codecs and, measured, for SHRED; onnxruntime float32 kernels may round differently with
     the batch size). wall_seconds of each result is the batch's wall time divided by S.
     """
     if not scenarios:

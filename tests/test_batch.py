@@ -2,8 +2,10 @@
 
     .venv/bin/python -m pytest tests/test_batch.py -q
 
-The first run compiles the mapped CasADi functions (about a minute; cached in ~/.cache/dmpc).
+The first run compiles the mapped CasADi functions (a few minutes; cached in ~/.cache/dmpc).
 """
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -72,6 +74,25 @@ def test_consistent_policy_with_a_lossy_codec_equals_simulate():
         _assert_close(a, b)
 
 
+@pytest.mark.parametrize(("direction", "combination", "agents"), [("newton", "safeguarded", 3), ("gradient", "plain", 2)])
+def test_other_directions_and_convex_step_rules_equal_simulate(direction, combination, agents):
+    # `safeguarded` drops directions often early on, so the drop-the-worst loop is exercised too.
+    scenarios = [test_scenario(agents, seed) for seed in range(2)]
+    solver = SolverConfig(direction=direction, combination=combination)
+    alone = _alone(scenarios, 6.0, solver)
+    for a, b in zip(alone, _together(scenarios, 6.0, solver), strict=True):
+        _assert_identical(a, b)
+    if combination == "safeguarded":
+        assert all(a.weight_counts.get("dropped", 0) > 0 for a in alone)
+
+
+def test_a_larger_hessian_shift_is_mirrored():
+    scenarios = [test_scenario(3, seed) for seed in range(2)]
+    solver = SolverConfig(shift_floor=1e-6, shift_margin=0.5)
+    for a, b in zip(_alone(scenarios, 8.0, solver), _together(scenarios, 8.0, solver), strict=True):
+        _assert_identical(a, b)
+
+
 def test_medium_channel_with_losses_and_late_plans_equals_simulate():
     scenarios = [test_scenario(4, seed) for seed in range(2)]
     codec = make_codec("dct10")
@@ -101,6 +122,25 @@ def test_invalid_latents_are_counted_and_handled_as_simulate_does():
         _assert_identical(a, b)
 
 
+class _BatchSensitive(IdentityCodec):
+    """Rounds differently when decoding more than one latent, as float32 kernels may."""
+
+    name = "batch-sensitive"
+
+    def decode(self, latents, horizon):
+        plans = super().decode(latents, horizon)
+        return plans * (1 + 1e-12) if len(plans) > 1 else plans
+
+
+def test_auto_codec_batching_falls_back_when_batched_decoding_rounds_differently():
+    scenarios = [test_scenario(2, seed) for seed in range(2)]
+    alone = _alone(scenarios, 5.0, codec=_BatchSensitive())
+    for a, b in zip(alone, simulate_batch(scenarios, 20, 5.0, codec=_BatchSensitive()), strict=True):
+        _assert_identical(a, b)
+    forced = simulate_batch(scenarios, 20, 5.0, codec=_BatchSensitive(), codec_batch=True)
+    assert not np.array_equal(alone[0].poses, forced[0].poses)  # the fake codec does make a difference
+
+
 def test_results_do_not_depend_on_the_batch_composition():
     a, b, c = (test_scenario(3, seed) for seed in (5, 6, 7))
     first = simulate_batch([a, b, c], 20, 8.0)
@@ -124,9 +164,10 @@ def test_stacked_factorisations_equal_positive_definite_member_by_member():
     rng = np.random.default_rng(0)
     for m in (1, 7, 40):
         stack = np.stack([_symmetric(rng, m, kind) for kind in ("pd", "indefinite", "singular", "pd") * 3])
-        got = positive_definite_batch(stack)
-        for member, chol in zip(stack, got, strict=True):
-            assert np.array_equal(positive_definite(member), chol)
+        for floor, margin in ((1e-10, 0.0), (1e-6, 0.5)):
+            got = positive_definite_batch(stack, floor, margin)
+            for member, chol in zip(stack, got, strict=True):
+                assert np.array_equal(positive_definite(member, floor, margin), chol)
 
 
 def test_batched_newton_directions_equal_newton_direction_row_by_row():
@@ -139,6 +180,13 @@ def test_batched_newton_directions_equal_newton_direction_row_by_row():
     got = newton_directions(grad, hess, -upper, upper, u)
     for row in range(k):
         assert np.array_equal(newton_direction(grad[row], hess[row], -upper, upper, u[row]), got[row])
+
+
+def test_every_solver_setting_is_one_the_batched_engine_mirrors():
+    # A new SolverConfig field changes Agent; dmpc/batch.py must learn it before this passes again.
+    mirrored = {"iterations_per_step", "direction", "step_initial", "step_factor", "armijo", "max_trials",
+                "combination", "policy", "shift_floor", "shift_margin"}
+    assert {f.name for f in dataclasses.fields(SolverConfig)} == mirrored
 
 
 def test_bad_batches_are_rejected():

@@ -85,7 +85,9 @@ def test_export_refuses_a_graph_that_differs_from_torch(tmp_path, monkeypatch):
     from services.codec_trainer import export as export_module
 
     model = Codec(Arch("shred"))
-    monkeypatch.setattr(export_module, "parity", lambda *a, **k: 1e-3)
+    monkeypatch.setattr(export_module, "parity_report",
+                        lambda *a, **k: {"scaled": 1e-3, "torch_float32_noise": 1e-7, "latent_max_abs": 1e-3,
+                                         "plan_max_abs": 1e-3})
     with pytest.raises(RuntimeError, match="differs from torch"):
         export(model, tmp_path / "shred", {}, {20: plans(4, 20)})
     assert not (tmp_path / "shred" / "manifest.json").exists()

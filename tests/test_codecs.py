@@ -30,6 +30,13 @@ def smooth_plans(batch: int, horizon: int, seed: int = 0) -> np.ndarray:
     return amp * np.cos(np.pi * freq * t + phase)
 
 
+def controller_plans() -> np.ndarray:
+    """Returns agent 0's candidates of the first 10 s of an unseen training-distribution scenario."""
+    from services.codec_trainer.record import record_scenario
+
+    return record_scenario((100_000, 20, 10.0, 3))[2].astype(np.float64)
+
+
 @pytest.fixture(scope="module")
 def bundles(tmp_path_factory) -> Path:
     """Returns a folder with untrained bundles of all six codecs and pca10 (export and parity are real)."""
@@ -201,7 +208,8 @@ def test_unknown_bundle_folder_is_a_codec_error(tmp_path):
 def test_shipped_codecs_reconstruct_controller_like_plans(name):
     codec = make_codec(name, models_dir=SHIPPED)
     manifest = json.loads((SHIPPED / name / "manifest.json").read_text())
-    assert manifest["parity_max_abs"] <= 1e-5 and manifest["latent_size"] == 10
-    plans = smooth_plans(16, 20)
+    assert manifest["parity"]["scaled"] <= max(1e-5, 2 * manifest["parity"]["torch_float32_noise"])
+    assert manifest["latent_size"] == 10
+    plans = controller_plans()
     mse = np.mean((codec.decode(codec.encode(plans), 20) - plans) ** 2)
-    assert mse < 0.05  # a trained codec is far better than the plans' own variance (about 0.1)
+    assert mse < 0.6 * np.mean(plans ** 2)  # better than sending nothing, on the hard first 10 s

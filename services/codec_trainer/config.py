@@ -78,9 +78,10 @@ class BuildConfig(BaseModel):
 
     @classmethod
     def quick_config(cls, out: Path, work: Path) -> BuildConfig:
-        """Returns the CI variant: a few scenarios, a few epochs, the whole pipeline in about a minute."""
+        """Returns the CI variant: a few scenarios (H = 20 and 25 only: each new H compiles the solver
+        once, about 20 s), a few epochs, the whole pipeline in about a minute."""
         return cls(out=out, work=work, quick=True,
-                   record=RecordConfig(scenarios_main=4, scenarios_per_extra_horizon=1, duration_s=20.0),
+                   record=RecordConfig(scenarios_main=4, scenarios_per_extra_horizon=2, extra_horizons=(25,), duration_s=20.0),
                    train=TrainConfig(samples_main=2000, samples_per_extra_horizon=200, search_samples=600, max_epochs=3,
                                      trial_epochs=1, patience=2, trials=1, search_seconds=20, train_seconds=30))
 

@@ -11,13 +11,16 @@ Add: about 11 nodes of 0.25..0.5 us each) by a third. What makes it small:
     it is folded into that layer's weights (W_ih @ W_head); no per-step output layer is computed;
   * LSTMP's projections are folded into the next matrices (W_hh @ W_hr, W_ih @ W_hr), so the graph
     never projects inside the loop;
-  * the per-step outputs are mapped to input pairs once at the end by one MatMul over all steps.
+  * the per-step outputs are mapped to input pairs once at the end by one MatMul over all steps;
+  * with one layer and a linear output map (cell-lstm, LSTMP) the decoder is an autonomous
+    recurrence, h_tau = LSTM(h_tau-1; R = W_hh + W_ih W_head), so steps 2..H are one LSTM node.
 A variable-horizon decoder is unrolled for `max_horizon` steps; decoding H <= max_horizon takes the
 first H steps (the recurrence emits u(H-1), u(H-2), ... and does not depend on H otherwise).
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import platform
@@ -141,7 +144,7 @@ def encoder_model(model: Codec) -> onnx.ModelProto:
     return g.model(inputs, outputs, f"dmpc {a.name} encoder")
 
 
-def decoder_model(model: Codec, max_horizon: int = 25) -> onnx.ModelProto:
+def decoder_model(model: Codec, max_horizon: int = 25, fold: bool = True) -> onnx.ModelProto:
     """Returns the decoder graph: latent (B, 10) -> plans (B, H, 2) (fixed H) or steps (B, max_horizon, 2).
 
     For the LSTM decoders, steps[:, tau - 1] is the output of decoder step tau = u(H - tau); the runtime
@@ -198,10 +201,28 @@ def decoder_model(model: Codec, max_horizon: int = 25) -> onnx.ModelProto:
     b_up = [""] + [biases(bias[k]) for k in range(1, layers)]
     for k in range(1, layers):  # upper layers start from zero states
         state.append(lstm(state[k - 1][0], w_up[k], r[k], b_up[k]))
+    if layers == 1 and phi == "identity" and fold:
+        # Autonomous recurrence: with one layer and a linear output map, the fed-back input is linear in
+        # h, so steps 2..H are one LSTM with R = W_hh + W_ih W_head and no input: one node for all steps.
+        h1, c1 = state[0]
+        xz = g.one("Expand", [g.one("Mul", [h1, g.const(np.zeros(1))]), g.const(np.array([max_horizon - 1, 1, 1]))])
+        y, _, _ = g.op("LSTM", [xz, g.const(np.zeros((1, 4 * n, n))), weights(w_hh[0] + fold_w), biases(fold_b), "",
+                                h1, c1], 3, hidden_size=n)
+        g.nodes[-1].output[1] = g.nodes[-1].output[2] = ""
+        rest = g.one("Squeeze", [y, g.const(np.array([1]))])  # (Hmax - 1, B, n)
+        seq = g.one("Transpose", [g.one("Concat", [h1, rest], axis=0)], perm=[1, 0, 2])
+        g.one("Add", [g.one("MatMul", [seq, g.const(head_w.T)]), g.const(head_b)])
+        g.nodes[-1].output[0] = "steps"
+        return g.model([helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])],
+                       [helper.make_tensor_value_info("steps", TensorProto.FLOAT, ["B", max_horizon, 2])],
+                       f"dmpc {a.name} decoder, one LSTM node for steps 2..{max_horizon}")
     tops = [g.act(state[-1][0], phi)]
     w0, b0 = weights(fold_w), biases(fold_b)
+    if not fold:  # compute u = head(phi(top)) each step, as torch does (2 more nodes per step)
+        w0, b0, head_wt, head_bt = weights(w_ih[0]), biases(bias[0]), g.const(head_w.T), g.const(head_b)
     for _ in range(1, max_horizon):
-        new = [lstm(tops[-1], w0, r[0], b0, *state[0])]
+        x = tops[-1] if fold else g.one("Add", [g.one("MatMul", [tops[-1], head_wt]), head_bt])
+        new = [lstm(x, w0, r[0], b0, *state[0])]
         for k in range(1, layers):
             new.append(lstm(new[k - 1][0], w_up[k], r[k], b_up[k], *state[k]))
         state = new
@@ -225,21 +246,41 @@ def session(model_bytes: bytes) -> ort.InferenceSession:
     return ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
 
 
-def parity(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto, data: dict[int, np.ndarray]) -> float:
-    """Returns the largest |onnxruntime - torch| over latents and decoded plans on held-out data."""
+def parity_report(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto,
+                  data: dict[int, np.ndarray]) -> dict[str, float]:
+    """Returns the largest onnxruntime-vs-torch differences on held-out data: absolute and scaled.
+
+    `scaled` is max |ort - torch| / max(1, |torch|): absolute for plans (normalised, |u| <= 1) and
+    relative for large latents (an LSTM cell state of 20 has a float32 spacing of 2e-6).
+    `torch_float32_noise` is how far torch's own float32 result is from the same model in float64.
+    """
     enc, dec = session(encoder.SerializeToString()), session(decoder.SerializeToString())
-    worst = 0.0
+    out = {"latent_max_abs": 0.0, "plan_max_abs": 0.0, "scaled": 0.0, "torch_float32_noise": 0.0}
     model.eval()
+    exact = copy.deepcopy(model).double()  # the same model in float64: its float32 rounding floor
     for horizon, plans in data.items():
         x = plans.astype(np.float32)
         with torch.no_grad():
             z_t = model.encode(torch.from_numpy(x))
             y_t = model.decode(z_t, horizon).numpy()
+            z_64 = exact.encode(torch.from_numpy(x).double()).numpy()
+            y_64 = exact.decode(z_t.double(), horizon).numpy()
+        z_t = z_t.numpy()
+        out["torch_float32_noise"] = max(out["torch_float32_noise"], float(np.max(np.abs(y_t - y_64))),
+                                         float(np.max(np.abs(z_t - z_64) / np.maximum(1.0, np.abs(z_64)))))
         z_o = enc.run(None, {"plans": x})[0]
-        out = dec.run(None, {"latent": z_t.numpy()})[0]
-        y_o = out if model.arch.name in FIXED_HORIZON else out[:, :horizon][:, ::-1]
-        worst = max(worst, float(np.max(np.abs(z_o - z_t.numpy()))), float(np.max(np.abs(y_o - y_t))))
-    return worst
+        y_o = dec.run(None, {"latent": z_t})[0]
+        y_o = y_o if model.arch.name in FIXED_HORIZON else y_o[:, :horizon][:, ::-1]
+        out["latent_max_abs"] = max(out["latent_max_abs"], float(np.max(np.abs(z_o - z_t))))
+        out["plan_max_abs"] = max(out["plan_max_abs"], float(np.max(np.abs(y_o - y_t))))
+        for got, ref in ((z_o, z_t), (y_o, y_t)):
+            out["scaled"] = max(out["scaled"], float(np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref)))))
+    return out
+
+
+def parity(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto, data: dict[int, np.ndarray]) -> float:
+    """Returns max |ort - torch| / max(1, |torch|) over latents and decoded plans on held-out data."""
+    return parity_report(model, encoder, decoder, data)["scaled"]
 
 
 def sha256(path: Path) -> str:
@@ -259,9 +300,12 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
     a = model.arch
     fixed = a.name in FIXED_HORIZON
     encoder, decoder = encoder_model(model), decoder_model(model, max_horizon)
-    worst = parity(model, encoder, decoder, held_out)
-    if not worst <= tolerance:
-        raise RuntimeError(f"{a.name}: onnxruntime differs from torch by {worst:.2e} > {tolerance:.0e}")
+    report = parity_report(model, encoder, decoder, held_out)
+    # 1e-5, unless torch's own float32 rounding is already of that size (a trained LSTM decoder with
+    # cell states of 20 over 25 steps): then twice that floor. An export bug is orders larger.
+    limit = max(tolerance, 2.0 * report["torch_float32_noise"])
+    if not report["scaled"] <= limit:
+        raise RuntimeError(f"{a.name}: onnxruntime differs from torch by {report['scaled']:.2e} > {limit:.1e}")
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx.save(encoder, out_dir / "encoder.onnx")
     onnx.save(decoder, out_dir / "decoder.onnx")
@@ -278,7 +322,9 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
         "decoder_output": "plans" if fixed else "reverse_steps",
         "normalisation": {"kind": "input_box", "divide_by": info.get("box_upper", [1.0, 1.0])},
         "validation_loss": info.get("validation_loss"),
-        "parity_max_abs": worst,
+        "parity_max_abs": max(report["latent_max_abs"], report["plan_max_abs"]),
+        "parity": {**report, "tolerance": limit, "held_out_sequences": {str(h): len(v) for h, v in held_out.items()},
+                   "criterion": "max |onnxruntime - torch| / max(1, |torch|) over latents and plans"},
         "data_fingerprint": info.get("data_fingerprint"),
         "training": info.get("training", {}),
         "versions": versions(),

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 from services.codec_trainer.config import PAPER, BuildConfig, RecordConfig, TrainConfig
 
@@ -109,9 +110,14 @@ def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]
         model = Codec(Arch(**rec["arch"]))
         model.load_state_dict(torch.load(ck / f"{name}.pt", weights_only=True))
         rec["training"] = {**rec["training"], "scaled": scaled(config)}
-        m = export(model, config.out / name, rec, held_out(name, plans, box_upper, config.train),
-                   config.train.max_horizon, config.train.min_horizon)
-        print(f"export: {name} val {m['validation_loss']:.3e} parity {m['parity_max_abs']:.1e}", file=sys.stderr)
+        try:
+            m = export(model, config.out / name, rec, held_out(name, plans, box_upper, config.train),
+                       config.train.max_horizon, config.train.min_horizon)
+        except RuntimeError as err:  # a parity failure: report it, keep the other codecs
+            print(f"export: {name} FAILED: {err}", file=sys.stderr)
+            continue
+        print(f"export: {name} val {m['validation_loss']:.3e} parity {m['parity']['scaled']:.1e} "
+              f"(abs latent {m['parity']['latent_max_abs']:.1e}, plan {m['parity']['plan_max_abs']:.1e})", file=sys.stderr)
         manifests[name] = m
     data = codec_data("shred", plans, box_upper, config.train)
     m = export_pca(data.train[20], config.out / "pca10",
@@ -163,6 +169,10 @@ def train_cli(argv: list[str]) -> int:
             record(RecordConfig(scenarios_main=args.scenarios), Path(args.out))
             return 0
         config = _build_config(args)
+    except ValidationError as err:
+        first = err.errors()[0]
+        print(f"dmpc train: {'.'.join(map(str, first['loc'])) or 'settings'}: {first['msg']}", file=sys.stderr)
+        return 2
     except (_UsageError, ValueError) as err:
         print(str(err).splitlines()[0], file=sys.stderr)
         return 2

@@ -1,0 +1,113 @@
+"""Benchmark rows of `dmpc reproduce`: closed loops batched vs one at a time, and the table-h20 projection.
+
+    python -m services.reproduce_bench           # the full rows (about 4 minutes)
+    python -m services.reproduce_bench --quick   # a short look
+
+`make bench` (services/bench.py) adds these rows to BENCHMARKS.md. Both engines run the same
+scenarios in the same process, interleaved, so the ratio holds on a shared machine; the absolute
+rates move with the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from dmpc.batch import simulate_batch, warm_up
+from dmpc.closed_loop import simulate
+from dmpc.codec import make_codec
+from dmpc.formation import DT_S
+from dmpc.scenarios import test_scenario
+from services.reproduce import BATCH_SCENARIOS, T_END_S
+
+PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
+
+
+def batched_rate(agents: int, scenarios: int, duration_s: float, codec: str = "none") -> float:
+    """Returns scenario-steps per second of simulate_batch on test scenarios 0..scenarios-1."""
+    batch = [test_scenario(agents, seed) for seed in range(scenarios)]
+    warm_up(agents, 20)  # compiled functions loaded before timing
+    started = time.perf_counter()
+    res = simulate_batch(batch, 20, duration_s, codec=make_codec(codec))
+    return scenarios * res[0].steps / (time.perf_counter() - started)
+
+
+def alone_rate(agents: int, scenarios: int, duration_s: float, codec: str = "none") -> float:
+    """Returns scenario-steps per second of `simulate`, one scenario after the other."""
+    steps, started = 0, time.perf_counter()
+    for seed in range(scenarios):
+        steps += simulate(test_scenario(agents, seed), 20, duration_s, codec=make_codec(codec)).steps
+    return steps / (time.perf_counter() - started)
+
+
+def speedup(agents: int, scenarios: int, duration_s: float, repeats: int) -> tuple[float, float]:
+    """Returns median (batched, one at a time) scenario-steps per second over interleaved repeats."""
+    rates = [(batched_rate(agents, scenarios, duration_s), alone_rate(agents, scenarios, duration_s))
+             for _ in range(repeats)]
+    return float(np.median([r[0] for r in rates])), float(np.median([r[1] for r in rates]))
+
+
+def projected_seconds(rate_n2: float, rate_n4: float, lossy_factor: float, workers: int) -> dict[int, float]:
+    """Returns projected wall seconds of table-h20 per N from batched rates at N = 2 and 4.
+
+    Per (scenario, agent) iteration the cost is taken linear in N, fitted through the two rates
+    (a scenario-step is p_bar N of them); codecs other than `none` cost lossy_factor times more.
+    """
+    c2, c4 = 1 / (rate_n2 * 2), 1 / (rate_n4 * 4)  # seconds per scenario-step and agent
+    slope = (c4 - c2) / 2
+    out = {}
+    for n, t_end in T_END_S.items():
+        per_step = n * max(c2 + slope * (n - 2), c2)
+        steps = PAPER_SCENARIOS * math.ceil(round(t_end / DT_S, 9))
+        out[n] = steps * per_step * (1 + (PAPER_CODECS - 1) * lossy_factor) / workers
+    return out
+
+
+def markdown(quick: bool) -> list[str]:
+    """Returns the BENCHMARKS.md rows: batched vs one at a time, and the projected table-h20 wall time."""
+    scenarios, window_s, repeats = (4, 10.0, 1) if quick else (12, 40.0, 3)
+    rows = ["## Reproduce: batched closed loops", "",
+            f"`simulate_batch` (dmpc/batch.py) vs `simulate` one scenario after the other, the same {scenarios}",
+            f"test scenarios, first {window_s:g} s, H = 20, p_bar = 3, codec `none`, ideal channel, one process;",
+            f"median of {repeats} interleaved repeats. Both give bit-identical runs (tests/test_batch.py).", "",
+            "| N | batched scenario-steps/s | one at a time scenario-steps/s | speedup |", "|---|---|---|---|"]
+    for agents in (2, 4):
+        fast, slow = speedup(agents, scenarios, window_s, repeats)
+        rows.append(f"| {agents} | {fast:.0f} | {slow:.0f} | {fast / slow:.1f}x |")
+        print(rows[-1], file=sys.stderr)
+    # The projection needs whole runs: near the goal an iteration costs about twice what it costs early on.
+    full_s = 20.0 if quick else T_END_S[2]
+    size = scenarios if quick else BATCH_SCENARIOS // 3
+    r2, r4 = batched_rate(2, size, full_s), batched_rate(4, size, full_s)
+    lossy = r4 / batched_rate(4, size, full_s, "f16")
+    workers = min(2, os.cpu_count() or 1)
+    per_n = projected_seconds(r2, r4, lossy, workers)
+    total_min = sum(per_n.values()) / 60
+    rows += ["", f"Projection (not a measurement) of `dmpc reproduce table-h20` at full scale ({PAPER_SCENARIOS} scenarios x",
+             f"N = 2..6 x {PAPER_CODECS} codecs, T_end 200/200/200/300/450 s) on {workers} worker processes, from batched",
+             f"runs of {size} scenarios over the first {full_s:g} s: {r2:.0f} (N = 2) and {r4:.0f} (N = 4) scenario-steps/s",
+             f"with `none`; `f16` (sender-exact, so every agent makes its own convex step) costs {lossy:.2f}x that at N = 4,",
+             "applied to every codec but `none`; ONNX encode/decode time is not included. Cost per agent-iteration",
+             "is extrapolated linearly in N to N = 3, 5, 6.", "",
+             "| N | projected minutes |", "|---|---|"]
+    rows += [f"| {n} | {s / 60:.0f} |" for n, s in per_n.items()]
+    rows.append(f"| all | {total_min:.0f} (target: 60) |")
+    print(rows[-1], file=sys.stderr)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    print("\n".join(markdown(args.quick)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
