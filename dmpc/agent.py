@@ -53,13 +53,20 @@ def positive_definite(hess: np.ndarray, floor: float = 1e-10, margin: float = 0.
     """
     diag = np.diag(hess)
     scale = max(1.0, float(np.max(np.abs(diag))))
+    eye = np.eye(len(hess))
     if np.min(diag) > 0:
         try:
             return np.linalg.cholesky(hess)
         except np.linalg.LinAlgError:
             pass
+    if np.min(diag) >= 0:
+        # Singular but not indefinite, the usual case: the last input enters J only through its own
+        # input cost, so its row is exactly 0 once it is 0. The floor alone is what eigvalsh would give.
+        try:
+            return np.linalg.cholesky(hess + floor * scale * eye)
+        except np.linalg.LinAlgError:
+            pass
     tau = (1 + margin) * max(0.0, -float(np.linalg.eigvalsh(hess)[0])) + floor * scale
-    eye = np.eye(len(hess))
     while True:  # rounding can leave the shifted matrix a hair short of positive definite
         try:
             return np.linalg.cholesky(hess + tau * eye)

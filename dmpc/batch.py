@@ -156,13 +156,22 @@ def positive_definite_batch(hess: np.ndarray, floor: float = 1e-10, margin: floa
     shift = np.flatnonzero(~first) if chol is None else np.flatnonzero(_failed(chol))
     if not shift.size:
         return chol
-    # The last input enters J only through its own input cost; in an exact own block it stays exactly
-    # 0 (zero gradient and curvature, warm-started as a copy of itself), so the Hessian is singular
-    # and this eigvalsh (about 60 us at 2H = 40) is paid on nearly every own step.
+    eye = np.eye(hess.shape[1])
+    # As in dmpc.agent.positive_definite: a singular, non-indefinite diagonal tries the floor shift first.
+    semi = shift[diag[shift].min(axis=1) >= 0]
+    if semi.size:
+        got = _cholesky_or_nan(hess[semi] + (floor * scale[semi])[:, None, None] * eye)
+        ok = ~_failed(got)
+        if chol is None:
+            chol = np.full_like(hess, np.nan)
+        chol[semi[ok]] = got[ok]
+        shift = np.setdiff1d(shift, semi[ok])
+        if not shift.size:
+            return chol
+    # Indefinite: one eigvalsh (about 60 us at 2H = 40) for the smallest shift.
     h = hess if shift.size == len(hess) else hess[shift]
     lam = -np.linalg.eigvalsh(h)[:, 0]
     tau = (1 + margin) * np.where(lam > 0.0, lam, 0.0) + floor * scale[shift]
-    eye = np.eye(hess.shape[1])
     for _ in range(2000):  # rounding can leave a shifted matrix a hair short of positive definite
         got = _cholesky_or_nan(h + tau[:, None, None] * eye)
         bad = _failed(got)

@@ -54,7 +54,8 @@ QUICK_MODELS = REPO / "build" / "models-quick"
 # + Zenoh framing of a put (~14). An estimate for the arithmetic; the measured bytes go in the table.
 WIRE_OVERHEAD_BYTES = 80
 TABLE_COLUMNS = ["codec", "models", "agents", "horizon", "iterations", "rate", "info_received_pct",
-                 "info_received_per_agent_pct", "final_value_function", "final_y_error", "plan_bytes", "republished",
+                 "info_received_per_agent_pct", "final_value_function", "final_y_error", "inputs_missing_pct",
+                 "iteration_ms", "plan_bytes", "republished",
                  "late", "router_egress_bytes_per_iteration", "router_egress_packets_per_iteration",
                  "tbf_drops", "load_1min_before", "load_1min_after", "steps", "wall_s", "run_dir"]
 
@@ -276,6 +277,15 @@ def codec_models(codec: str, fallback: Path | None = QUICK_MODELS) -> tuple[str 
     return None
 
 
+def bundle_note(codec: str, folder: str | None, label: str) -> str:
+    """Returns a note naming the codec bundle a run used and when it was written (bundles get retrained)."""
+    from dmpc.onnx_codec import default_models_dir
+
+    manifest = Path(folder or default_models_dir()) / codec / "manifest.json"
+    written = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(manifest.stat().st_mtime)) if manifest.exists() else "?"
+    return f"{codec}: {label} bundle {manifest.parent} (manifest written {written})."
+
+
 def run_one(net: Topology, options: SwarmOptions, nice: int = 0) -> dict:
     """Runs one realtime swarm across the topology; returns its summary plus link counters and load."""
     before, load_before = net.counters(), os.getloadavg()[0]
@@ -308,15 +318,33 @@ def run_one(net: Topology, options: SwarmOptions, nice: int = 0) -> dict:
     return summary
 
 
+def record_stats(run_dir: Path, agents: int) -> tuple[float, float]:
+    """Returns (share of agent inputs that missed their tick, mean compute time per iteration in s) of a run."""
+    missed = expected = 0
+    iteration_s: list[float] = []
+    with open(Path(run_dir) / "record.jsonl") as f:
+        for line in f:
+            entry = json.loads(line)
+            if entry.get("type") == "step":
+                missed += len(entry["missing"])
+                expected += agents
+                iteration_s += [stats["iteration_s"] for stats in entry.get("agents", {}).values()]
+    share = missed / expected if expected else float("nan")
+    return share, (sum(iteration_s) / len(iteration_s) if iteration_s else float("nan"))
+
+
 def table_row(summary: dict, rate: str, models_label: str) -> dict:
     """Returns one row of netns.csv from a run summary."""
     iterations = max(1, int(summary["steps"]) * int(summary["iterations"]))
+    missed, iteration_s = record_stats(summary["run_dir"], int(summary["agents"]))
     per_agent = "/".join(f"{100 * v:.1f}" for v in summary["info_received_per_agent"])
     return {"codec": summary["codec"], "models": models_label, "agents": summary["agents"],
             "horizon": summary["horizon"], "iterations": summary["iterations"], "rate": rate,
             "info_received_pct": round(100 * summary["info_received"], 1), "info_received_per_agent_pct": per_agent,
             "final_value_function": round(summary["final_cost"], 1),
-            "final_y_error": round(summary["final_y_error"], 3), "plan_bytes": summary["plan_bytes"],
+            "final_y_error": round(summary["final_y_error"], 3),
+            "inputs_missing_pct": round(100 * missed, 1), "iteration_ms": round(1e3 * iteration_s, 2),
+            "plan_bytes": summary["plan_bytes"],
             "republished": summary.get("republished", ""), "late": sum(summary.get("late_per_agent", [])),
             "router_egress_bytes_per_iteration": round(summary["link"]["tx_bytes"] / iterations),
             "router_egress_packets_per_iteration": round(summary["link"]["tx_packets"] / iterations, 1),
@@ -328,11 +356,16 @@ def table_row(summary: dict, rate: str, models_label: str) -> dict:
 def markdown(rows: list[dict], notes: list[str]) -> str:
     """Returns the Markdown report of the rows: the table, the rate arithmetic and the notes."""
     shown = ["codec", "models", "agents", "horizon", "iterations", "rate", "info_received_pct",
-             "info_received_per_agent_pct", "final_value_function", "final_y_error", "plan_bytes",
-             "router_egress_bytes_per_iteration", "tbf_drops", "load_1min_before", "load_1min_after"]
+             "info_received_per_agent_pct", "final_value_function", "final_y_error", "inputs_missing_pct",
+             "iteration_ms", "plan_bytes", "router_egress_bytes_per_iteration", "tbf_drops", "load_1min_before", "load_1min_after"]
     lines = ["| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
     lines += ["| " + " | ".join(str(row[c]) for c in shown) + " |" for row in rows]
-    lines += ["", "Rate arithmetic (router egress, the bottleneck; budget per iteration = dt / p_bar):", ""]
+    lines += ["", "final_value_function: the value function J at the last step as `dmpc simulate` reports it (nan: no "
+              "agent's input reached the simulator in that step). inputs_missing_pct: agent inputs that missed their "
+              "simulator tick; the state broadcast and the inputs cross the same shaped links as the plans. "
+              "iteration_ms: mean compute time of one iteration (solve, encode, decode, combine), to compare with "
+              "the budget below; it grows with CPU load. Loads are 1-minute load averages before/after the run.",
+              "", "Rate arithmetic (router egress, the bottleneck; budget per iteration = dt / p_bar):", ""]
     for codec in dict.fromkeys(row["codec"] for row in rows):
         mine = [row for row in rows if row["codec"] == codec]
         n, p_bar, size = int(mine[0]["agents"]), int(mine[0]["iterations"]), int(mine[0]["plan_bytes"])
@@ -352,23 +385,44 @@ def markdown(rows: list[dict], notes: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+MODEL = ("Each agent runs in its own network namespace; router, simulator and metrics share one more; all "
+         "are joined by veth links to a Linux bridge, and every veth end has a `tc tbf` qdisc of the given rate "
+         "(bucket and queue limits in the notes). Agents are Zenoh clients, so each plan crosses the router, whose "
+         "egress carries N(N-1) copies per iteration: that link plays the shared Wi-Fi medium. Unlike Wi-Fi "
+         "multicast (each plan on the air once, at a low basic rate, with per-frame airtime and no retransmission), "
+         "TCP retransmits what tbf drops, so an overloaded link delays plans past their deadline rather than losing "
+         "them; `off` is the same namespaces unshaped, the control for CPU load.")
+
+
 def write_tables(rows: list[dict], out: Path, notes: list[str]) -> None:
-    """Writes out/netns.csv and out/netns.md."""
+    """Writes out/netns.csv, out/netns.md and out/notes.json (so the tables can be rebuilt from the runs)."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "netns.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=TABLE_COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
+    (out / "notes.json").write_text(json.dumps(notes, indent=1))
     (out / "netns.md").write_text("# Channel experiment on real processes (network namespaces, veth, tc tbf)\n\n"
                                   "Generated by `python -m services.netns_swarm` (realtime mode; run folders in "
-                                  "the `run_dir` column of netns.csv).\n\n" + markdown(rows, notes))
+                                  "the `run_dir` column of netns.csv).\n\n" + MODEL + "\n\n" + markdown(rows, notes))
+
+
+def rows_from_runs(out: Path) -> tuple[list[dict], list[str]]:
+    """Returns the table rows and notes of the runs kept in out/runs/*/netns_summary.json, in the order they ran."""
+    summaries = sorted(Path(out).glob("runs/*/netns_summary.json"), key=lambda path: path.stat().st_mtime)
+    rows = []
+    for path in summaries:
+        summary = json.loads(path.read_text())
+        rows.append(table_row(summary, summary["rate"], summary["models"]))
+    notes_path = Path(out) / "notes.json"
+    return rows, (json.loads(notes_path.read_text()) if notes_path.exists() else [])
 
 
 def section(out: Path = REPO / "results" / "netns") -> str:
-    """Returns the Markdown of the last netns run in out (for docs/RESULTS.md), or how to make one."""
-    report = Path(out) / "netns.md"
-    if report.exists():
-        return report.read_text()
+    """Returns the Markdown of the runs kept in out (for docs/RESULTS.md), or how to make them."""
+    rows, notes = rows_from_runs(out)
+    if rows:
+        return "# Channel experiment on real processes\n\n" + MODEL + "\n\n" + markdown(rows, notes)
     return ("# Channel experiment on real processes\n\nNot run yet (needs root): "
             "`python -m services.netns_swarm --agents 4 --iterations 27 --rate 4mbit 3mbit off`.\n")
 
@@ -393,8 +447,8 @@ def run(agents: int = 4, iterations: int = 27, codecs: tuple[str, ...] = ("none"
             log(notes[-1])
         else:
             chosen.append((codec, *found))
-            if found[1] == "quick-trained":
-                notes.append(f"{codec}: quick-trained bundle from {found[0]} (models/ has none yet).")
+            if codec != "none":
+                notes.append(bundle_note(codec, found[0], found[1]))
     with Topology(agents, burst=burst, latency=latency) as net:
         for rate in rates:
             net.shape(rate)
@@ -411,12 +465,14 @@ def run(agents: int = 4, iterations: int = 27, codecs: tuple[str, ...] = ("none"
                     log(notes[-1])
                     continue
                 summary["run_dir"] = str(run_dir)
+                (run_dir / "netns_summary.json").write_text(json.dumps({**summary, "rate": rate, "models": label}))
                 rows.append(table_row(summary, rate, label))
                 log(f"  info received {rows[-1]['info_received_pct']} % "
                     f"({rows[-1]['info_received_per_agent_pct']}), value {rows[-1]['final_value_function']}")
                 write_tables(rows, out, notes)
     notes.append(f"tbf burst {burst}, latency {latency} on every veth end; nice {nice} for the swarm processes; "
-                 f"{os.cpu_count()} cores; load = 1-minute load average before/after each run.")
+                 f"{os.cpu_count()} cores; load = 1-minute load average before/after each run; "
+                 f"{duration_s:g} s per run, seed {seed}; finished {time.strftime('%Y-%m-%d %H:%M %Z')}.")
     write_tables(rows, out, notes)
     return rows
 
@@ -441,7 +497,13 @@ def cli(argv: list[str] | None = None) -> int:
                    help="bundles used for codecs models/ does not have (labelled quick-trained)")
     p.add_argument("--out", default="results/netns")
     p.add_argument("--cleanup", action="store_true", help=f"only delete leftover {PREFIX}* namespaces and exit")
+    p.add_argument("--tables-only", action="store_true", help="only rebuild netns.csv/.md from <out>/runs (no root)")
     args = p.parse_args(argv)
+    if args.tables_only:
+        rows, notes = rows_from_runs(Path(args.out))
+        write_tables(rows, Path(args.out), notes)
+        print((Path(args.out) / "netns.md").read_text())
+        return 0 if rows else 1
     if os.geteuid() != 0:
         print("netns swarm: needs root (ip netns, tc)", file=sys.stderr)
         return 2

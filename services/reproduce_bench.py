@@ -28,28 +28,29 @@ from services.reproduce import BATCH_SCENARIOS, T_END_S
 PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
 
 
-def batched_rate(agents: int, scenarios: int, duration_s: float, codec: str = "none") -> float:
-    """Returns scenario-steps per second of simulate_batch on test scenarios 0..scenarios-1."""
+def batched_rate(agents: int, scenarios: int, duration_s: float, codec: str = "none") -> tuple[float, float]:
+    """Returns scenario-steps per second (wall clock, process CPU time) of simulate_batch on test scenarios."""
     batch = [test_scenario(agents, seed) for seed in range(scenarios)]
     warm_up(agents, 20)  # compiled functions loaded before timing
-    started = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     res = simulate_batch(batch, 20, duration_s, codec=make_codec(codec))
-    return scenarios * res[0].steps / (time.perf_counter() - started)
+    steps = scenarios * res[0].steps
+    return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
 
 
-def alone_rate(agents: int, scenarios: int, duration_s: float, codec: str = "none") -> float:
-    """Returns scenario-steps per second of `simulate`, one scenario after the other."""
-    steps, started = 0, time.perf_counter()
+def alone_rate(agents: int, scenarios: int, duration_s: float, codec: str = "none") -> tuple[float, float]:
+    """Returns scenario-steps per second (wall clock, process CPU time) of `simulate`, one after the other."""
+    steps, wall, cpu = 0, time.perf_counter(), time.process_time()
     for seed in range(scenarios):
         steps += simulate(test_scenario(agents, seed), 20, duration_s, codec=make_codec(codec)).steps
-    return steps / (time.perf_counter() - started)
+    return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
 
 
-def speedup(agents: int, scenarios: int, duration_s: float, repeats: int) -> tuple[float, float]:
-    """Returns median (batched, one at a time) scenario-steps per second over interleaved repeats."""
+def speedup(agents: int, scenarios: int, duration_s: float, repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """Returns median (wall, CPU) scenario-steps per second, batched and one at a time, over interleaved repeats."""
     rates = [(batched_rate(agents, scenarios, duration_s), alone_rate(agents, scenarios, duration_s))
              for _ in range(repeats)]
-    return float(np.median([r[0] for r in rates])), float(np.median([r[1] for r in rates]))
+    return np.median([r[0] for r in rates], axis=0), np.median([r[1] for r in rates], axis=0)
 
 
 def projected_seconds(rate_n2: float, rate_n4: float, lossy_factor: float, workers: int) -> dict[int, float]:
@@ -74,26 +75,28 @@ def markdown(quick: bool) -> list[str]:
     rows = ["## Reproduce: batched closed loops", "",
             f"`simulate_batch` (dmpc/batch.py) vs `simulate` one scenario after the other, the same {scenarios}",
             f"test scenarios, first {window_s:g} s, H = 20, p_bar = 3, codec `none`, ideal channel, one process;",
-            f"median of {repeats} interleaved repeats. Both give bit-identical runs (tests/test_batch.py).", "",
-            "| N | batched scenario-steps/s | one at a time scenario-steps/s | speedup |", "|---|---|---|---|"]
+            f"median of {repeats} interleaved repeats. Both give bit-identical runs (tests/test_batch.py). The last",
+            "column compares process CPU time, which the other users of a shared machine disturb less.", "",
+            "| N | batched scenario-steps/s | one at a time scenario-steps/s | speedup | speedup in CPU time |",
+            "|---|---|---|---|---|"]
     for agents in (2, 4):
         fast, slow = speedup(agents, scenarios, window_s, repeats)
-        rows.append(f"| {agents} | {fast:.0f} | {slow:.0f} | {fast / slow:.1f}x |")
+        rows.append(f"| {agents} | {fast[0]:.0f} | {slow[0]:.0f} | {fast[0] / slow[0]:.1f}x | {fast[1] / slow[1]:.1f}x |")
         print(rows[-1], file=sys.stderr)
     # The projection needs whole runs: near the goal an iteration costs about twice what it costs early on.
     full_s = 20.0 if quick else T_END_S[2]
     size = scenarios if quick else BATCH_SCENARIOS // 3
-    r2, r4 = batched_rate(2, size, full_s), batched_rate(4, size, full_s)
-    lossy = r4 / batched_rate(4, size, full_s, "f16")
+    r2, r4 = batched_rate(2, size, full_s)[1], batched_rate(4, size, full_s)[1]  # CPU time: a core per worker
+    lossy = r4 / batched_rate(4, size, full_s, "f16")[1]
     workers = min(2, os.cpu_count() or 1)
     per_n = projected_seconds(r2, r4, lossy, workers)
     total_min = sum(per_n.values()) / 60
     rows += ["", f"Projection (not a measurement) of `dmpc reproduce table-h20` at full scale ({PAPER_SCENARIOS} scenarios x",
-             f"N = 2..6 x {PAPER_CODECS} codecs, T_end 200/200/200/300/450 s) on {workers} worker processes, from batched",
-             f"runs of {size} scenarios over the first {full_s:g} s: {r2:.0f} (N = 2) and {r4:.0f} (N = 4) scenario-steps/s",
-             f"with `none`; `f16` (sender-exact, so every agent makes its own convex step) costs {lossy:.2f}x that at N = 4,",
-             "applied to every codec but `none`; ONNX encode/decode time is not included. Cost per agent-iteration",
-             "is extrapolated linearly in N to N = 3, 5, 6.", "",
+             f"N = 2..6 x {PAPER_CODECS} codecs, T_end 200/200/200/300/450 s) on {workers} worker processes with a core each,",
+             f"from the CPU time of batched runs of {size} scenarios over the first {full_s:g} s: {r2:.0f} (N = 2) and",
+             f"{r4:.0f} (N = 4) scenario-steps per CPU second with `none`. `f16` (sender-exact, so every agent makes",
+             f"its own convex step) costs {lossy:.2f}x that at N = 4, applied to every codec but `none`; ONNX",
+             "encode/decode time is not included. Cost per agent-iteration is extrapolated linearly in N to N = 3, 5, 6.", "",
              "| N | projected minutes |", "|---|---|"]
     rows += [f"| {n} | {s / 60:.0f} |" for n, s in per_n.items()]
     rows.append(f"| all | {total_min:.0f} (target: 60) |")

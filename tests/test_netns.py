@@ -22,10 +22,8 @@ def _netns_usable() -> bool:
         return False
 
 
-pytestmark = [
-    pytest.mark.skipif(os.geteuid() != 0, reason="needs root: creates network namespaces and tc qdiscs"),
-    pytest.mark.skipif(not _netns_usable(), reason="`ip netns` is not available on this machine"),
-]
+needs_root = pytest.mark.skipif(os.geteuid() != 0 or not _netns_usable(),
+                                reason="needs root and `ip netns`: creates network namespaces and tc qdiscs")
 
 
 def _root_links() -> str:
@@ -57,6 +55,7 @@ def test_rates_parse_in_bits():
         rate_bits_per_s("2mbps")  # tc's mbps is megabytes per second: refused, not misread
 
 
+@needs_root
 def test_setup_shapes_every_link_and_teardown_leaves_nothing():
     topology = Topology(agents=2, tag=_tag("s"))
     with topology:
@@ -69,6 +68,7 @@ def test_setup_shapes_every_link_and_teardown_leaves_nothing():
     assert "dmpcx-" not in _root_links()  # every link lived inside the namespaces
 
 
+@needs_root
 def test_teardown_also_after_a_failure():
     topology = Topology(agents=2, tag=_tag("f"))
     with pytest.raises(RuntimeError), topology:
@@ -77,6 +77,7 @@ def test_teardown_also_after_a_failure():
     assert not namespaces_with_prefix(f"dmpcx-{topology.tag}-")
 
 
+@needs_root
 def test_realtime_swarm_runs_across_the_namespaces(net, tmp_path):
     net.shape("off")
     summary = run_one(net, _swarm(tmp_path / "run", iterations=3, duration_s=2.0))
@@ -85,6 +86,7 @@ def test_realtime_swarm_runs_across_the_namespaces(net, tmp_path):
     assert summary["link"]["tx_bytes"] > 0  # the plans went over the router's veth, not loopback
 
 
+@needs_root
 def test_tight_rate_lowers_info_received_for_full_plans(net, tmp_path):
     received = {}
     for rate in ("20mbit", "300kbit"):

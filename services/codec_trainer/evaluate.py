@@ -23,6 +23,32 @@ import numpy as np
 RESULTS = Path("build/codec_eval/results.jsonl")
 
 
+class ZeroAnchored:
+    """A codec whose reconstruction of the all-zero plan is subtracted: decode(z) - decode(encode(0)).
+
+    Not the paper's codec; an experiment (`--codecs shred+z0`) on why learned codecs floor.
+    """
+
+    def __init__(self, inner, horizon: int):
+        self.inner, self.name, self.latent_dtype = inner, inner.name + "+z0", inner.latent_dtype
+        self.zero = inner.decode(inner.encode(np.zeros((1, horizon, 2))), horizon)
+        self.horizon = horizon
+
+    def supports(self, horizon: int) -> bool:
+        return horizon == self.horizon
+
+    def latent_size(self, horizon: int) -> int:
+        return self.inner.latent_size(horizon)
+
+    def encode(self, plans: np.ndarray) -> np.ndarray:
+        """Returns the inner codec's latents."""
+        return self.inner.encode(plans)
+
+    def decode(self, latents: np.ndarray, horizon: int) -> np.ndarray:
+        """Returns the inner reconstruction minus that of the zero plan."""
+        return self.inner.decode(latents, horizon) - self.zero
+
+
 def run(job: tuple[str, int, int, str, float, int]) -> dict:
     """Returns the summary of one closed-loop run (codec, N, seed, policy)."""
     from dmpc.agent import SolverConfig
@@ -31,8 +57,12 @@ def run(job: tuple[str, int, int, str, float, int]) -> dict:
     from dmpc.scenarios import test_scenario
 
     codec_name, agents, seed, policy, duration_s, horizon = job
+    if codec_name.endswith("+z0"):
+        codec = ZeroAnchored(make_codec(codec_name[:-3]), horizon)
+    else:
+        codec = make_codec(codec_name)
     res = simulate(test_scenario(agents, seed), horizon=horizon, duration_s=duration_s,
-                   solver=SolverConfig(policy=policy), codec=make_codec(codec_name))
+                   solver=SolverConfig(policy=policy), codec=codec)
     return {"codec": codec_name, "agents": agents, "seed": seed, "policy": policy, "duration_s": duration_s,
             "horizon": horizon, "final_value": res.final_cost, "final_y_error_m": res.final_y_error_m,
             "invalid": int(res.outcomes.invalid.sum()), "wall_s": round(res.wall_seconds, 2)}
@@ -64,13 +94,31 @@ def study(codecs: list[str], agents: list[int], seeds: int, policies: list[str],
                   f"V={r['final_value']:.2e} ({time.perf_counter() - started:.0f} s)", file=sys.stderr, flush=True)
 
 
+# The paper's Table for H = 20 (average, max, min of the final cost; N = 2..6, 200 scenarios).
+PAPER_H20 = {"none": ("1.66e-15", "9.38e-14", "< 1e-16"), "ae": ("3.12e-10", "9.89e-09", "2.03e-11"),
+             "shred": ("5.76e-14", "2.82e-13", "4.20e-15"), "cell-lstm": ("4.14e-07", "7.29e-06", "5.33e-08"),
+             "lstmp": ("4.41e-06", "2.13e-05", "2.69e-07"), "lstm-ffl": ("8.89e-09", "4.90e-07", "2.99e-11"),
+             "lstm-fflh": ("9.66e-09", "6.74e-07", "6.01e-11")}
+
+
 def table(path: Path, policy: str = "sender-exact") -> str:
     """Returns Markdown tables: mean / max / min final value function per codec and N, and per policy."""
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
     groups: dict[tuple, list[float]] = {}
     for r in rows:
         groups.setdefault((r["codec"], r["agents"], r["policy"]), []).append(r["final_value"])
-    lines = ["| codec | N | runs | mean | max | min |", "|---|---|---|---|---|---|"]
+    overall: dict[str, list[float]] = {}
+    for (codec, _, pol), vals in groups.items():
+        if pol == policy:
+            overall.setdefault(codec, []).extend(vals)
+    lines = ["| codec | runs (N = 2..4) | mean | median | max | min | paper: avg | max | min |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for codec, vals in sorted(overall.items(), key=lambda kv: float(np.mean(kv[1]))):
+        v = np.asarray(vals)
+        paper = PAPER_H20.get(codec, ("-", "-", "-"))
+        lines.append(f"| {codec} | {len(v)} | {v.mean():.2e} | {np.median(v):.2e} | {v.max():.2e} | {v.min():.2e} | "
+                     + " | ".join(paper) + " |")
+    lines += ["", "| codec | N | runs | mean | max | min |", "|---|---|---|---|---|---|"]
     for (codec, n, pol), vals in sorted(groups.items()):
         if pol != policy:
             continue

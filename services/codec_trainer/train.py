@@ -153,12 +153,16 @@ def suggest(trial: optuna.Trial, name: str) -> dict:
     return p
 
 
-def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stderr) -> dict:
-    """Returns the best parameters of a time-boxed, resumable Optuna search (the paper's best tried first)."""
+def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stderr, tag: str = "") -> dict:
+    """Returns the best parameters of a time-boxed, resumable Optuna search (the paper's best tried first).
+
+    The study is named after the codec and `tag` (the data fingerprint), so new data start a new study.
+    """
     (work / "optuna").mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'optuna' / f'{name}.db').resolve()}"
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(study_name=name, storage=storage, direction="minimize", load_if_exists=True,
+    study = optuna.create_study(study_name=f"{name}-{tag}" if tag else name, storage=storage, direction="minimize",
+                                load_if_exists=True,
                                 sampler=optuna.samplers.TPESampler(seed=config.seed),
                                 pruner=optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=1))
     small = Data(subsample(data.train, config.search_samples, config.seed), subsample(data.val, config.search_samples // 9,
@@ -199,7 +203,7 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
     horizons = horizons_for(name, plans)
     data = codec_data(name, plans, box_upper, config)
     started = time.perf_counter()
-    params = search(name, data, config, work, log)
+    params = search(name, data, config, work, log, tag=fingerprint[:12])
     arch = arch_from(name, params)
     model = Codec(arch)
     res = fit(model, data, params["lr"], params["batch"], config.max_epochs, config.patience, config.train_seconds,
