@@ -23,7 +23,16 @@ ways: (1) multicast puts each plan on the air once (N per iteration, not N(N-1))
 rate with a per-frame airtime overhead (preamble, backoff), which `--rate` stands in for; (2) TCP
 retransmits what tbf drops and Zenoh drops what its queues cannot hold, where Wi-Fi multicast has
 neither acknowledgements nor retransmission, so congestion shows up as late plans rather than lost
-ones; (3) the agents' own uplinks are separate pipes, not airtime they share with the router.
+ones; (3) the agents' own uplinks are separate pipes, not airtime they share with the router; (4) the
+simulator's state broadcast and the agents' inputs cross the same links, so under congestion inputs
+miss their tick too (the `inputs_missing_pct` column), which the channel model of `dmpc simulate`
+does not do.
+
+Rate: at N = 4, p_bar = 27 an iteration has dt / p_bar = 9.26 ms. Unshaped, the router's egress
+carries about 5.9 kB per iteration with `none` (347-byte plans: 5.1 Mbit/s) and 2.4 kB with 10-number
+latents (67-71 bytes: 2.1 Mbit/s), headers, state, acknowledgements and republishes included. At
+4 Mbit/s (4.6 kB per iteration) full plans are 130 % of the link, latents about 55 %: the headline
+rate. 3 Mbit/s (3.5 kB) is the tighter check, where latents reach 70-80 % and start queueing.
 `--rate off` runs the same namespaces unshaped: the control that separates link effects from CPU
 load (realtime results depend on both; the 1-minute load average is recorded with every run).
 """
@@ -35,6 +44,7 @@ import csv
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -300,6 +310,8 @@ def run_one(net: Topology, options: SwarmOptions, nice: int = 0) -> dict:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, env=env, cwd=str(REPO))
         try:
             stdout, _ = proc.communicate(timeout=limit_s)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"swarm did not end within {limit_s:.0f} s; see {options.out}/launcher.log") from None
         finally:
             if proc.poll() is None:  # timeout or Ctrl-C: let it stop its swarm, then make sure
                 proc.terminate()
@@ -391,7 +403,9 @@ MODEL = ("Each agent runs in its own network namespace; router, simulator and me
          "egress carries N(N-1) copies per iteration: that link plays the shared Wi-Fi medium. Unlike Wi-Fi "
          "multicast (each plan on the air once, at a low basic rate, with per-frame airtime and no retransmission), "
          "TCP retransmits what tbf drops, so an overloaded link delays plans past their deadline rather than losing "
-         "them; `off` is the same namespaces unshaped, the control for CPU load.")
+         "them; the simulator's state and the agents' inputs share the links, so congestion also makes inputs "
+         "miss their tick, which the channel model does not. `off` is the same namespaces unshaped, the "
+         "control for CPU load.")
 
 
 def write_tables(rows: list[dict], out: Path, notes: list[str]) -> None:
@@ -419,10 +433,10 @@ def rows_from_runs(out: Path) -> tuple[list[dict], list[str]]:
 
 
 def section(out: Path = REPO / "results" / "netns") -> str:
-    """Returns the Markdown of the runs kept in out (for docs/RESULTS.md), or how to make them."""
-    rows, notes = rows_from_runs(out)
-    if rows:
-        return "# Channel experiment on real processes\n\n" + MODEL + "\n\n" + markdown(rows, notes)
+    """Returns the Markdown report of the last run into out (for docs/RESULTS.md), or how to make one."""
+    report = Path(out) / "netns.md"
+    if report.exists():
+        return report.read_text()
     return ("# Channel experiment on real processes\n\nNot run yet (needs root): "
             "`python -m services.netns_swarm --agents 4 --iterations 27 --rate 4mbit 3mbit off`.\n")
 
@@ -454,6 +468,7 @@ def run(agents: int = 4, iterations: int = 27, codecs: tuple[str, ...] = ("none"
             net.shape(rate)
             for codec, models, label in chosen:
                 run_dir = out / "runs" / f"{codec}-N{agents}-p{iterations}-{rate}"
+                shutil.rmtree(run_dir, ignore_errors=True)  # this run's own folder from an earlier run
                 options = SwarmOptions(agents=agents, horizon=horizon, iterations=iterations, duration_s=duration_s,
                                        codec=codec, seed=seed, models=models, mode="realtime", out=run_dir,
                                        metrics=False, log_level="warning", start_timeout_s=90.0)
@@ -497,7 +512,8 @@ def cli(argv: list[str] | None = None) -> int:
                    help="bundles used for codecs models/ does not have (labelled quick-trained)")
     p.add_argument("--out", default="results/netns")
     p.add_argument("--cleanup", action="store_true", help=f"only delete leftover {PREFIX}* namespaces and exit")
-    p.add_argument("--tables-only", action="store_true", help="only rebuild netns.csv/.md from <out>/runs (no root)")
+    p.add_argument("--tables-only", action="store_true",
+                   help="only rebuild netns.csv/.md from every run folder in <out>/runs (no root)")
     args = p.parse_args(argv)
     if args.tables_only:
         rows, notes = rows_from_runs(Path(args.out))
