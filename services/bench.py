@@ -89,16 +89,39 @@ def core_section(quick: bool) -> list[str]:
     return rows
 
 
-def plugin_sections(quick: bool) -> list[str]:
-    """Returns the rows of the codec and swarm benchmarks (modules with `markdown(quick) -> list[str]`)."""
+SCRIPT_SECTIONS = [  # (heading, explanation, command): scripts that print Markdown rows themselves
+    ("Codecs: encode and decode time per message, wire bytes",
+     "onnxruntime, one thread, no spinning; medians; B=7 is one call for N - 1 = 7 peers, per message. "
+     "Targets: every LSTM decoder at most 2x SHRED's FNN decoder and at most 100 us at H = 25.",
+     ["-m", "services.codec_trainer.bench", "--calls", "{calls}"]),
+    ("Swarm: wire bytes and plan latency through the Zenoh router",
+     "Two Zenoh sessions in one process (same clock) through a router process on loopback; latency "
+     "includes encode and decode.",
+     ["-m", "services.bench_swarm", "--messages", "{messages}"]),
+]
+
+
+def script_sections(quick: bool) -> list[str]:
+    """Returns the sections printed by the codec and swarm benchmark scripts."""
     rows: list[str] = []
-    for module in ("services.codec_trainer.bench", "services.bench_swarm", "services.reproduce_bench"):
+    for heading, text, args in SCRIPT_SECTIONS:
+        argv = [a.format(calls=200 if quick else 2000, messages=100 if quick else 500) for a in args]
+        proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, timeout=1800)
+        body = proc.stdout.strip() if proc.returncode == 0 else f"(failed: {proc.stderr.strip().splitlines()[-1:]})"
+        rows += ["", f"## {heading}", "", text, f"Command: `python {' '.join(argv)}`", "", body]
+        print(f"{heading}: done", file=sys.stderr)
+    return rows
+
+
+def plugin_sections(quick: bool) -> list[str]:
+    """Returns the rows of benchmark modules with `markdown(quick) -> list[str]` (the batched engine)."""
+    rows: list[str] = []
+    for module in ("services.reproduce_bench",):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError:
             continue
-        if hasattr(mod, "markdown"):
-            rows += ["", *mod.markdown(quick)]
+        rows += ["", *mod.markdown(quick)]
     return rows
 
 
@@ -112,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{cpu.stdout.strip() or platform.processor()}, Python {platform.python_version()}.",
             "These machines are shared and noisy: read the numbers as ratios within one run.", ""]
     rows += core_section(args.quick)
+    rows += script_sections(args.quick)
     rows += plugin_sections(args.quick)
     text = "\n".join(rows) + "\n"
     if args.quick:
