@@ -324,6 +324,7 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("name", help=" | ".join((*EXPERIMENTS, "all")))
     ap.add_argument("--scenarios", type=int, default=None, help="cap on scenarios per table cell (default: the paper's)")
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
+    ap.add_argument("--agents", type=int, nargs="+", default=None, help="only these formation sizes N")
     ap.add_argument("--workers", type=int, default=max(mp.cpu_count(), 1))
     ap.add_argument("--out", default=str(ROOT / "results"))
     ap.add_argument("--docs", default=str(ROOT / "docs" / "RESULTS.md"), help="where `all` writes its report")
@@ -339,7 +340,8 @@ def cli(argv: list[str]) -> int:
     sections = []
     for name in names:
         out = Path(args.out) / name
-        records = run_jobs(jobs_for(name, args.scenarios, args.codecs), out / "runs.jsonl", args.workers, name)
+        jobs = [j for j in jobs_for(name, args.scenarios, args.codecs) if not args.agents or j.agents in args.agents]
+        records = run_jobs(jobs, out / "runs.jsonl", args.workers, name)
         sections.append(report(name, records, out))
         print(f"{name}: tables and figure in {out}/", file=sys.stderr)
     if args.name == "all":
