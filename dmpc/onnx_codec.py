@@ -61,7 +61,8 @@ def read_manifest(bundle: Path, kind: str) -> dict:
     return manifest
 
 
-def _session(model: bytes | str):
+def session(model: bytes | str):
+    """Returns an onnxruntime session with the runtime's settings (one thread, no spinning, no arena)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -98,8 +99,8 @@ class OnnxCodec:
             raise CodecError(f"codec bundle {bundle}: bad horizon range or latent size in manifest")
         self.horizons = (lo, hi)
         try:
-            self._enc = _session(str(self.bundle / "encoder.onnx"))
-            self._dec = _session(str(self.bundle / "decoder.onnx"))
+            self._enc = session(str(self.bundle / "encoder.onnx"))
+            self._dec = session(str(self.bundle / "decoder.onnx"))
         except Exception as err:  # onnxruntime raises its own types for unreadable or invalid graphs
             raise CodecError(f"codec bundle {bundle}: cannot load ONNX ({type(err).__name__}: {err})") from None
         self._check_graphs()

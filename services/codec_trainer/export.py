@@ -32,6 +32,7 @@ import onnxruntime as ort
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
+from dmpc.onnx_codec import session
 from services.codec_trainer.models import FIXED_HORIZON, LATENT, Codec
 
 OPSET = 17
@@ -233,17 +234,6 @@ def decoder_model(model: Codec, max_horizon: int = 25, fold: bool = True) -> onn
     return g.model([helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])],
                    [helper.make_tensor_value_info("steps", TensorProto.FLOAT, ["B", max_horizon, 2])],
                    f"dmpc {a.name} decoder, unrolled for {max_horizon} steps")
-
-
-def session(model_bytes: bytes) -> ort.InferenceSession:
-    """Returns an onnxruntime session with the runtime's settings (one thread, no spinning)."""
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    so.inter_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    so.enable_cpu_mem_arena = False
-    return ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
 
 
 def parity_report(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto,
