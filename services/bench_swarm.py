@@ -12,7 +12,6 @@ after the decode on one clock, paced so messages do not queue. Bytes: `wire.enco
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ import zenoh
 from dmpc.codec import CodecError, codec_names, make_codec
 from schemas import keys, wire
 from schemas.messages import Plan
+from services.settings import client_config
 from services.swarm import REPO, free_port, wait_for_port
 
 
@@ -37,14 +37,6 @@ def loadable_codecs(models: Path | None = None) -> list:
         except CodecError:
             continue
     return sorted(out, key=lambda c: (c.name != "none", c.name))
-
-
-def _client(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
 
 
 def latency_s(codec, horizon: int, endpoint: str, messages: int, gap_s: float) -> np.ndarray:
@@ -65,7 +57,7 @@ def latency_s(codec, horizon: int, endpoint: str, messages: int, gap_s: float) -
             done.set()
 
     sent: dict[int, float] = {}
-    with zenoh.open(_client(endpoint)) as tx, zenoh.open(_client(endpoint)) as rx:
+    with zenoh.open(client_config(endpoint)) as tx, zenoh.open(client_config(endpoint)) as rx:
         sub = rx.declare_subscriber(key, receive)
         pub = tx.declare_publisher(key, express=True)
         time.sleep(0.5)  # let the subscription reach the router

@@ -59,6 +59,15 @@ class ConnectionSettings(BaseSettings):
         return check_name(value)
 
 
+def client_config(endpoint: str) -> zenoh.Config:
+    """Returns a Zenoh client configuration that connects to one endpoint, multicast scouting off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
 def zenoh_config(settings: ConnectionSettings) -> zenoh.Config:
     """Returns the Zenoh configuration of these settings."""
     conf = zenoh.Config()

@@ -23,6 +23,7 @@ from schemas import keys, wire
 from schemas.messages import Input, Plan, StepRecord
 from services.agent.inbox import Inbox
 from services.runs import read_run
+from services.settings import client_config
 from services.swarm import Swarm, SwarmOptions
 
 # --- the inbox: pure bookkeeping of what arrived when ---
@@ -126,14 +127,6 @@ def test_realtime_swarm_reports_info_received_per_agent(tmp_path):
     assert math.isfinite(summary["final_cost"])
 
 
-def _client(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
 def _wait_for_step(session, swarm: Swarm, step: int, timeout_s: float = 120.0) -> None:
     seen = []
     sub = session.declare_subscriber(keys.stats_key(swarm.options.swarm, "simulator"),
@@ -180,7 +173,7 @@ def _hostile_states() -> list[bytes]:
 def test_hostile_traffic_is_counted_and_dropped(tmp_path):
     opts = SwarmOptions(agents=3, duration_s=8.0, mode="realtime", out=tmp_path / "hostile", metrics=False)
     rounds = 5
-    with Swarm(opts) as swarm, zenoh.open(_client(swarm.endpoint)) as session:
+    with Swarm(opts) as swarm, zenoh.open(client_config(swarm.endpoint)) as session:
         captured: list[bytes] = []
         sub = session.declare_subscriber(keys.plan_key(opts.swarm, 0), lambda s: captured.append(s.payload.to_bytes()))
         block = zenoh.CongestionControl.BLOCK  # the test must not lose its own messages on the way
@@ -208,7 +201,7 @@ def test_hostile_traffic_is_counted_and_dropped(tmp_path):
 @pytest.mark.parametrize("mode, duration_s, kill_at", [("realtime", 6.0, 8), ("sync", 60.0, 40)])
 def test_killing_an_agent_the_others_go_on_and_the_record_says_so(tmp_path, mode, duration_s, kill_at):
     opts = SwarmOptions(agents=3, duration_s=duration_s, mode=mode, out=tmp_path / "kill", metrics=False)
-    with Swarm(opts) as swarm, zenoh.open(_client(swarm.endpoint)) as session:
+    with Swarm(opts) as swarm, zenoh.open(client_config(swarm.endpoint)) as session:
         _wait_for_step(session, swarm, kill_at)
         swarm.kill("agent-2")
         summary = swarm.wait(timeout_s=180)
@@ -224,7 +217,7 @@ def test_killing_an_agent_the_others_go_on_and_the_record_says_so(tmp_path, mode
 
 def test_a_restarted_agent_rejoins_the_run(tmp_path):
     opts = SwarmOptions(agents=3, duration_s=10.0, mode="realtime", out=tmp_path / "rejoin", metrics=False)
-    with Swarm(opts) as swarm, zenoh.open(_client(swarm.endpoint)) as session:
+    with Swarm(opts) as swarm, zenoh.open(client_config(swarm.endpoint)) as session:
         _wait_for_step(session, swarm, 4)
         swarm.kill("agent-2")
         swarm.respawn("agent-2")
@@ -258,7 +251,7 @@ def test_agent_fetches_its_codec_from_the_codec_server(tmp_path):
         assert wait_for_port(port, 15.0)
         procs.append(subprocess.Popen([sys.executable, "-m", "services.cli", "codec-server", *common,
                                        "--models", str(tmp_path / "models")], cwd=REPO))
-        with zenoh.open(_client(endpoint)) as session:
+        with zenoh.open(client_config(endpoint)) as session:
             deadline = time.monotonic() + 30.0
             while not list(session.liveliness().get(keys.alive_key(swarm, "codec-server", 0), timeout=1.0)):
                 assert time.monotonic() < deadline, "codec server did not come up"
