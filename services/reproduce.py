@@ -42,6 +42,29 @@ CHANNEL_CASES = [  # (N, H, p_bar, T_end, codecs): the paper's table of embedded
 PAPER_H20 = {"none": (1.66e-15, 9.38e-14, 1e-16), "ae": (3.12e-10, 9.89e-9, 2.03e-11), "shred": (5.76e-14, 2.82e-13, 4.20e-15),
              "cell-lstm": (4.14e-7, 7.29e-6, 5.33e-8), "lstmp": (4.41e-6, 2.13e-5, 2.69e-7),
              "lstm-ffl": (8.89e-9, 4.90e-7, 2.99e-11), "lstm-fflh": (9.66e-9, 6.74e-7, 6.01e-11)}
+PAPER_HORIZONS = {  # the paper's Table for H = 18..30: (mean, max, min); None is "< 1e-16"
+    ("none", 18): (2.29e-14, 2.26e-12, None),
+    ("cell-lstm", 18): (1.24e-05, 5.25e-05, 1.57e-06), ("lstmp", 18): (8.92e-06, 3.05e-05, 6.45e-07),
+    ("lstm-ffl", 18): (1.11e-08, 6.55e-08, 4.28e-10), ("lstm-fflh", 18): (1.5e-08, 2.34e-07, 9.81e-10),
+    ("none", 21): (3.42e-15, 3.08e-13, None), ("cell-lstm", 21): (1.2e-07, 2.26e-06, 1.09e-08),
+    ("lstmp", 21): (3.2e-07, 5.11e-06, 2.99e-08), ("lstm-ffl", 21): (1.36e-08, 7.06e-07, 8.22e-11),
+    ("lstm-fflh", 21): (7.84e-08, 5.89e-06, 7.09e-11), ("none", 22): (5.27e-16, 3.02e-14, None),
+    ("cell-lstm", 22): (2.48e-07, 1.08e-05, 1.4e-08), ("lstmp", 22): (6.68e-07, 3.59e-06, 3.69e-08),
+    ("lstm-ffl", 22): (4.82e-08, 3.11e-06, 7.39e-11), ("lstm-fflh", 22): (4.13e-08, 2.08e-06, 4.62e-11),
+    ("none", 23): (None, 1.5e-15, None), ("cell-lstm", 23): (1.08e-07, 4.84e-06, 2.22e-09),
+    ("lstmp", 23): (1.47e-07, 2.77e-06, 1.76e-08), ("lstm-ffl", 23): (5.1e-08, 2.57e-06, 5.44e-11),
+    ("lstm-fflh", 23): (9.66e-08, 4.88e-06, 2.37e-10), ("none", 24): (1.57e-15, 1.24e-13, None),
+    ("cell-lstm", 24): (2.72e-07, 1.29e-05, 3.94e-09), ("lstmp", 24): (2.83e-07, 1.52e-05, 1.01e-08),
+    ("lstm-ffl", 24): (8.43e-08, 5.59e-06, 2.24e-10), ("lstm-fflh", 24): (3.61e-07, 2.72e-05, 1.4e-09),
+    ("none", 25): (None, 3.1e-15, None), ("cell-lstm", 25): (7.16e-07, 6.14e-05, 5.27e-09),
+    ("lstmp", 25): (4.61e-07, 3.53e-05, 9.75e-09), ("lstm-ffl", 25): (1.69e-07, 9.95e-06, 3.16e-12),
+    ("lstm-fflh", 25): (3.3e-07, 2.13e-05, 3.05e-09), ("none", 26): (7.3e-16, 5.05e-14, None),
+    ("cell-lstm", 26): (5.31e-07, 3.07e-05, 2.09e-08), ("lstmp", 26): (2.86e-07, 2.01e-05, 9.02e-09),
+    ("lstm-ffl", 26): (9.66e-07, 1.5e-05, 1.9e-07), ("lstm-fflh", 26): (4.39e-07, 3.13e-05, 2.55e-09),
+    ("none", 30): (None, 6e-16, None), ("cell-lstm", 30): (0.00146, 0.00457, 0.00038),
+    ("lstmp", 30): (0.000238, 0.00066, 3.4e-05), ("lstm-ffl", 30): (0.0207, 0.0511, 0.0038),
+    ("lstm-fflh", 30): (1.45e-05, 0.00014, 2.92e-06),
+}
 PAPER_CHANNEL = {(8, 20, 3, "none"): 98.97, (8, 20, 3, "shred"): 99.02, (8, 20, 3, "lstm-fflh"): 99.12,
                  (4, 20, 27, "none"): 0.00, (4, 20, 27, "shred"): 98.29, (4, 20, 27, "lstm-fflh"): 90.70,
                  (8, 20, 12, "none"): 0.02, (8, 20, 12, "shred"): 98.01, (8, 20, 12, "lstm-fflh"): 87.43,
@@ -137,6 +160,11 @@ def _batch_key(job: Job) -> tuple:
             job.half_width_m)
 
 
+def _cost(batch: list[Job]) -> float:
+    """Returns a batch's relative cost: agent-iterations (N x steps x p_bar, summed over its runs)."""
+    return float(sum(j.agents * j.duration_s * j.iterations for j in batch))
+
+
 def batches(jobs: list[Job], size: int = BATCH_SCENARIOS) -> list[list[Job]]:
     """Returns the jobs in batches of at most `size` that differ only in the seed, costliest first."""
     groups: dict[tuple, list[Job]] = {}
@@ -147,7 +175,7 @@ def batches(jobs: list[Job], size: int = BATCH_SCENARIOS) -> list[list[Job]]:
         parts = math.ceil(len(group) / size)
         step = math.ceil(len(group) / parts)  # equal parts: 120 runs are 60 + 60, not 100 + 20
         out += [group[k : k + step] for k in range(0, len(group), step)]
-    return sorted(out, key=lambda b: -len(b) * b[0].agents * b[0].duration_s * b[0].iterations)
+    return sorted(out, key=lambda b: -_cost(b))
 
 
 def run_batch(jobs: list[Job]) -> list[dict]:
@@ -180,8 +208,12 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     """Returns the records of all jobs, running only those not in `log` yet (resumable)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     done: dict[str, dict] = {}
-    if log.exists():
-        for line in log.read_text().splitlines():
+    text = log.read_text() if log.exists() else ""
+    if text and not text.endswith("\n"):  # a line cut by a crash: end it, so the next record starts a line
+        with open(log, "a") as f:
+            f.write("\n")
+    if text:
+        for line in text.splitlines():
             try:
                 rec = json.loads(line)
             except json.JSONDecodeError:  # a line cut by a crash
@@ -192,6 +224,7 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
           file=sys.stderr)
     progress = Progress(label)
     parts = batches(todo, min(BATCH_SCENARIOS, max(1, math.ceil(len(todo) / max(workers, 1)))))
+    total_cost, done_cost = sum(map(_cost, parts)) or 1.0, 0.0
     finished = 0
     with open(log, "a") as f:
         if workers > 1 and len(parts) > 1:
@@ -206,11 +239,17 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
                     done[Job(**{x: rec[x] for x in Job.__dataclass_fields__}).key] = rec
                 f.flush()
                 finished += len(recs)
-                progress(finished - 1, len(todo))
+                done_cost += _cost([Job(**{x: r[x] for x in Job.__dataclass_fields__}) for r in recs])
+                progress(finished - 1, len(todo), work=done_cost / total_cost)  # the ETA weighs runs by their cost
         finally:
             if pool is not None:
                 pool.terminate()
     return [done[j.key] for j in jobs]
+
+
+def _paper_cells(paper: tuple) -> list:
+    """Returns the paper's (mean, max, min) for a table, "<1e-16" where the paper prints that."""
+    return ["<1e-16" if v is None else v for v in paper]
 
 
 def _stats(values) -> tuple[float, float, float]:
@@ -239,6 +278,10 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    if not records:
+        text = f"### {name}\n\nNo runs (every run was filtered out by --agents/--codecs).\n"
+        (out_dir / f"{name}.md").write_text(text)
+        return text
     if name == "table-channel":
         groups: dict[tuple, list[dict]] = {}
         for r in records:
@@ -246,14 +289,18 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
         rows = []
         for (n, h, p, c), rs in groups.items():
             paper = PAPER_CHANNEL.get((n, h, p, c))
-            rows.append([c, n, h, p, rs[0]["duration_s"], len(rs), round(100 * np.mean([r["info_received"] for r in rs]), 2),
-                         "" if paper is None else paper, float(np.mean([r["final_cost"] for r in rs])), rs[0]["plan_bytes"]])
+            info = 100 * np.mean([r["info_received"] for r in rs])
+            rows.append([c, n, h, p, int(rs[0]["duration_s"]), len(rs), f"{info:.1f}",
+                         "" if paper is None else f"{paper:.2f}", float(np.mean([r["final_cost"] for r in rs])),
+                         rs[0]["plan_bytes"]])
+        rows.sort(key=lambda r: (r[1], r[2], r[3], r[0] != "none", r[0]))
         text = _write_table(out_dir / name, ["codec", "N", "H", "p_bar", "T_end", "runs", "info received %", "paper %",
                                              "mean final value", "plan bytes"], rows, f"{name} ({CHANNEL})")
         fig, ax = plt.subplots(figsize=(9, 4))
         labels = [f"{r[0]}\nN={r[1]} H={r[2]} p={r[3]}" for r in rows]
-        ax.bar(range(len(rows)), [r[6] for r in rows], color="tab:blue", label="ours")
-        ax.scatter(range(len(rows)), [r[7] if r[7] != "" else np.nan for r in rows], color="k", marker="_", s=300, label="paper")
+        ax.bar(range(len(rows)), [float(r[6]) for r in rows], color="tab:blue", label="ours (channel model)")
+        ax.scatter(range(len(rows)), [float(r[7]) if r[7] != "" else np.nan for r in rows], color="k", marker="_", s=300,
+                   label="paper (Raspberry Pis, Wi-Fi)")
         ax.set_xticks(range(len(rows)), labels, fontsize=7)
         ax.set_ylabel("info received in %")
         ax.legend()
@@ -278,7 +325,8 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
             ax.set_xlabel("y-error at 300 s in m")
             ax.set_ylabel("empirical CDF")
             ax.set_title(title)
-            ax.legend(fontsize=6)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=6)
         fig.tight_layout()
         fig.savefig(out_dir / f"{name}.png", dpi=110)
         plt.close(fig)
@@ -290,6 +338,13 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
     rows = []
     for (c, h, n), vs in sorted(groups.items()):
         rows.append([c, h, n, len(vs), *_stats(vs)])
+    if name == "table-horizons":  # and over all N, like the paper's table
+        per_cell: dict[tuple[str, int], list[float]] = {}
+        for r in records:
+            per_cell.setdefault((r["codec"], r["horizon"]), []).append(r["final_cost"])
+        for (c, h), vs in sorted(per_cell.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+            paper = PAPER_HORIZONS.get((c, h))
+            rows.append([c, h, "all", len(vs), *_stats(vs), *(_paper_cells(paper) if paper else ("", "", ""))])
     if name == "table-h20":  # and over all N, like the paper's table
         per_codec: dict[str, list[float]] = {}
         for r in records:
@@ -298,17 +353,23 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
             paper = PAPER_H20.get(c)
             rows.append([c, 20, "all", len(vs), *_stats(vs), *(paper or ("", "", ""))])
     header = ["codec", "H", "N", "runs", "mean", "max", "min"]
-    if name == "table-h20":
+    if name in ("table-h20", "table-horizons"):
         header += ["paper mean", "paper max", "paper min"]
     rows = [r + [""] * (len(header) - len(r)) for r in rows]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     xs = sorted({r[2] for r in rows if r[2] != "all"}) if name == "table-h20" else sorted({r[1] for r in rows})
-    for c in sorted({r[0] for r in rows}):
+    for k, c in enumerate(sorted({r[0] for r in rows})):
+        color = f"C{k % 10}"
         if name == "table-h20":
             ys = [next((r[4] for r in rows if r[0] == c and r[2] == x), np.nan) for x in xs]
-        else:
-            ys = [np.mean([r[4] for r in rows if r[0] == c and r[1] == x] or [np.nan]) for x in xs]
-        ax.semilogy(xs, np.maximum(ys, 1e-30), marker="o", label=c)
+        else:  # the mean over all N at each H, and the paper's as a dashed line
+            ys = [next((r[4] for r in rows if r[0] == c and r[1] == x and r[2] == "all"), np.nan) for x in xs]
+            paper = [(PAPER_HORIZONS.get((c, x)) or (np.nan,))[0] for x in xs]
+            paper = [1e-16 if v is None else v for v in paper]
+            ax.semilogy(xs, paper, ls="--", lw=1, color=color, alpha=0.7)
+        ax.semilogy(xs, np.maximum(ys, 1e-30), marker="o", label=c, color=color)
+    if name == "table-horizons":
+        ax.plot([], [], ls="--", color="gray", label="paper")
     ax.set_xlabel("N" if name == "table-h20" else "H")
     ax.set_ylabel("mean value function at T_end")
     ax.legend(fontsize=7)
@@ -337,16 +398,17 @@ def cli(argv: list[str]) -> int:
         raise UsageError(f"dmpc reproduce: unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)} or all")
     if args.scenarios is not None and args.scenarios < 1:
         raise UsageError("dmpc reproduce: --scenarios must be at least 1")
-    sections = []
+    sections: dict[str, tuple[list[dict], str]] = {}
     for name in names:
         out = Path(args.out) / name
         jobs = [j for j in jobs_for(name, args.scenarios, args.codecs) if not args.agents or j.agents in args.agents]
         records = run_jobs(jobs, out / "runs.jsonl", args.workers, name)
-        sections.append(report(name, records, out))
+        sections[name] = (records, report(name, records, out))
         print(f"{name}: tables and figure in {out}/", file=sys.stderr)
     if args.name == "all":
-        Path(args.docs).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.docs).write_text("# Results\n\nGenerated by `dmpc reproduce all"
-                                   + (f" --scenarios {args.scenarios}" if args.scenarios else "") + "`.\n\n"
-                                   + "\n".join(sections))
+        from services import results_doc
+
+        command = "dmpc reproduce all" + (f" --scenarios {args.scenarios}" if args.scenarios else "")
+        results_doc.write(sections, command, Path(args.out), Path(args.docs))
+        print(f"all: report in {args.docs}", file=sys.stderr)
     return 0

@@ -91,12 +91,13 @@ class Progress:
         self.started = time.perf_counter()
         self.last = 0.0
 
-    def __call__(self, done: int, total: int, value: float | None = None) -> None:
+    def __call__(self, done: int, total: int, value: float | None = None, work: float | None = None) -> None:
+        """Shows item done (0-based) of total; work: the fraction of the work done, if items differ in cost."""
         now = time.perf_counter()
         if not self.enabled or (now - self.last < 0.2 and done + 1 < total):
             return
         self.last = now
-        frac = (done + 1) / total
+        frac = (done + 1) / total if work is None else min(max(work, 1e-9), 1.0)
         eta = (now - self.started) / frac * (1 - frac)
         bar = "#" * int(30 * frac)
         tail = f" J={value:.2e}" if value is not None else ""

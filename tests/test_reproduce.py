@@ -1,0 +1,135 @@
+"""`dmpc reproduce`: the experiment design, resuming, the report, and the paper's qualitative findings on small runs.
+
+    .venv/bin/python -m pytest tests/test_reproduce.py -q
+
+The findings are checked on the shipped codecs (models/) with real onnxruntime sessions, on a few seeded
+scenarios: SHRED ends closer to the formation than every variable-horizon codec at H = 20 (the paper's
+Table for H = 20), and on the constrained shared medium full plans collapse while SHRED gets through
+(the paper's Table of embedded results, N = 4 / p_bar = 27).
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from services import reproduce
+from services.reproduce import CHANNEL, T_END_S, VARIABLE_H, Job, jobs_for, report, run_batch, run_jobs
+
+
+def _mean(records, codec, key="final_cost"):
+    return float(np.mean([r[key] for r in records if r["codec"] == codec]))
+
+
+def test_table_h20_at_full_scale_is_the_papers_design():
+    jobs = jobs_for("table-h20", None, None)
+    codecs = sorted({j.codec for j in jobs})
+    assert {"none", "shred", "ae", *VARIABLE_H, "f32", "f16", "pca10", "dct10"} <= set(codecs)
+    assert len(jobs) == 200 * 5 * len(codecs)
+    assert {(j.agents, j.duration_s) for j in jobs} == set(T_END_S.items())
+    assert all(j.horizon == 20 and j.iterations == 3 and j.channel == "ideal" for j in jobs)
+
+
+def test_scenarios_and_codecs_cap_the_runs():
+    jobs = jobs_for("table-h20", 2, ["none", "shred"])
+    assert len(jobs) == 2 * 5 * 2
+    assert {j.seed for j in jobs} == {0, 1}
+    horizons = jobs_for("table-horizons", 3, None)
+    assert {j.horizon for j in horizons} == set(reproduce.HORIZONS)
+    assert {j.codec for j in horizons} <= {"none", *VARIABLE_H}
+    channel = jobs_for("table-channel", 1, None)
+    assert {(j.agents, j.iterations) for j in channel} == {(8, 3), (4, 27), (8, 12), (8, 10)}
+    assert all(j.channel == CHANNEL for j in channel)
+
+
+def test_unknown_experiment_is_a_usage_error():
+    from services.errors import UsageError
+
+    with pytest.raises(UsageError, match="unknown experiment"):
+        jobs_for("table-h99", 1, None)
+    with pytest.raises(UsageError, match="--scenarios"):
+        reproduce.cli(["table-h20", "--scenarios", "0"])
+
+
+def test_a_rerun_continues_where_the_last_one_stopped(tmp_path, capsys):
+    log = tmp_path / "runs.jsonl"
+    jobs = [Job("table-h20", "none", 2, 20, seed, 2.0) for seed in range(2)]
+    first = run_jobs(jobs[:1], log, 1, "test")
+    assert len(first) == 1 and log.read_text().count("\n") == 1
+    # Mark the finished run and add a line cut by a crash: the rerun keeps the one and skips the other.
+    rec = {**first[0], "final_cost": -1.0}
+    log.write_text(json.dumps(rec) + "\n" + '{"experiment": "table-h2')
+    both = run_jobs(jobs, log, 1, "test")
+    assert "1 already done, 1 to go" in capsys.readouterr().err
+    assert both[0]["final_cost"] == -1.0  # not recomputed
+    assert both[1]["seed"] == 1 and both[1]["final_cost"] > 0
+    again = run_jobs(jobs, log, 1, "test")
+    assert [r["final_cost"] for r in again] == [r["final_cost"] for r in both]
+    assert "0 to go" in capsys.readouterr().err
+
+
+def test_batched_jobs_equal_one_job_at_a_time():
+    jobs = [Job("table-h20", "f16", 3, 20, seed, 3.0) for seed in range(3)]
+    together = run_batch(jobs)
+    alone = [reproduce.run_job(j) for j in jobs]
+    for a, b in zip(together, alone, strict=True):
+        assert a["final_cost"] == b["final_cost"] and a["info_received"] == b["info_received"]
+
+
+def test_report_writes_csv_markdown_and_a_figure(tmp_path):
+    records = [{"codec": c, "horizon": 20, "agents": n, "final_cost": scale * (1 + s), "seed": s}
+               for c, scale in (("none", 1e-20), ("shred", 1e-7)) for n in (2, 3) for s in range(2)]
+    text = report("table-h20", records, tmp_path)
+    rows = (tmp_path / "table-h20.csv").read_text().splitlines()
+    assert rows[0].startswith("codec,H,N,runs,mean,max,min,paper mean")
+    assert "| shred | 20 | all | 4 | 1.50e-07 | 2.00e-07 | 1.00e-07 | 5.76e-14 |" in text
+    assert (tmp_path / "table-h20.md").read_text() == text
+    assert (tmp_path / "table-h20.png").stat().st_size > 10_000
+
+
+def test_shred_beats_the_variable_horizon_codecs_at_h20():
+    """The paper's Table for H = 20: SHRED's value function at the end is below every variable-H codec's."""
+    records = []
+    for codec in ("shred", *VARIABLE_H):
+        records += run_batch([Job("table-h20", codec, 2, 20, seed, T_END_S[2]) for seed in range(3)])
+    shred = _mean(records, "shred")
+    for codec in VARIABLE_H:
+        assert shred < _mean(records, codec), f"shred {shred:.2e} vs {codec} {_mean(records, codec):.2e}"
+
+
+def test_on_the_constrained_channel_full_plans_collapse_and_shred_gets_through():
+    """The paper's embedded results, N = 4 / p_bar = 27: no reduction about 0 %, SHRED about 98 %."""
+    jobs = {c: Job("table-channel", c, 4, 20, 0, 10.0, 27, CHANNEL) for c in ("none", "shred")}
+    got = {c: run_batch([j])[0]["info_received"] for c, j in jobs.items()}
+    assert got["shred"] > 0.95
+    assert got["none"] < 0.5 * got["shred"]
+
+
+def _h20_records(shred_value):
+    values = {"none": 1e-22, "shred": shred_value, "dct10": 1e-21, **{c: 1e-5 for c in VARIABLE_H}}
+    return [{"codec": c, "horizon": 20, "agents": 2, "seed": s, "final_cost": v * (1 + s), "wall_seconds": 1.0}
+            for c, v in values.items() for s in range(2)]
+
+
+def test_results_findings_follow_the_numbers():
+    from services.results_doc import findings
+
+    good = " ".join(findings({"table-h20": _h20_records(1e-8)}))
+    assert "(holds, as in the paper)" in good and "dct10" in good
+    bad = " ".join(findings({"table-h20": _h20_records(1e-3)}))
+    assert "does NOT hold" in bad
+
+
+def test_results_document_has_every_section_and_its_figure(tmp_path):
+    from services.results_doc import write
+
+    out_root, docs = tmp_path / "results", tmp_path / "docs" / "RESULTS.md"
+    recs = _h20_records(1e-8)
+    sections = {"table-h20": (recs, report("table-h20", recs, out_root / "table-h20"))}
+    text = write(sections, "dmpc reproduce all --scenarios 2", out_root, docs, models=tmp_path)
+    assert docs.read_text() == text
+    assert text.startswith("# Results") and "`dmpc reproduce all --scenarios 2`" in text
+    assert "## Findings" in text and "## Where and why we differ" in text
+    assert "![table-h20](figures/results/table-h20.png)" in text
+    assert (docs.parent / "figures" / "results" / "table-h20.png").exists()
+    assert "| shred | 20 | all | 2 |" in text
