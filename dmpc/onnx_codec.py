@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dmpc.codec import CodecError, check_latents, denormalise, normalise, register
+from dmpc.codec import CodecError, check_latents, normalise, register
 from dmpc.formation import InputBox
 
 LEARNED = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
@@ -98,6 +98,7 @@ class OnnxCodec:
         if not (1 <= lo <= hi and self.size >= 1):
             raise CodecError(f"codec bundle {bundle}: bad horizon range or latent size in manifest")
         self.horizons = (lo, hi)
+        self._upper = self.box.upper  # float64 (2,): the denormalisation factor
         try:
             self._enc = session(str(self.bundle / "encoder.onnx"))
             self._dec = session(str(self.bundle / "decoder.onnx"))
@@ -138,17 +139,28 @@ class OnnxCodec:
     def decode(self, latents: np.ndarray, horizon: int) -> np.ndarray:
         """Returns plans (B, H, 2) in physical units; raises CodecError for a bad latent or horizon."""
         self._check_horizon(horizon)
-        z = check_latents(latents, self.size, self.name)
-        if np.max(np.abs(z), initial=0.0) > np.finfo(np.float32).max:
-            raise CodecError(f"{self.name}: latent overflows float32")
-        z = z.astype(np.float32)
+        z = self._latents32(latents)
         out = self._dec.run(None, {"latent": z})[0]
         if self.reverse:
             out = out[:, :horizon][:, ::-1]
-        plans = denormalise(out.astype(np.float64), self.box)
-        if not np.all(np.isfinite(plans)):
+        if not np.isfinite(out).all():
             raise CodecError(f"{self.name}: decoded plan is not finite")
-        return plans
+        return out * self._upper  # float32 * float64: the same as denormalise(out.astype(float64))
+
+    def _latents32(self, latents: np.ndarray) -> np.ndarray:
+        """Returns latents as float32 (B, size); raises CodecError as check_latents does, or on overflow.
+
+        The checks cost more than a small decoder's graph, so the common case (finite float32 off the
+        wire) takes one isfinite pass; anything else goes through check_latents for its message.
+        """
+        z = np.asarray(latents)
+        if z.ndim != 2 or z.shape[1] != self.size or not np.isfinite(z).all():
+            check_latents(z, self.size, self.name)  # raises with the precise reason
+        if z.dtype != np.float32:
+            if np.max(np.abs(z), initial=0.0) > np.finfo(np.float32).max:
+                raise CodecError(f"{self.name}: latent overflows float32")
+            z = z.astype(np.float32)
+        return z
 
 
 def _factory(name: str):

@@ -73,9 +73,12 @@ def test_unknown_architecture_rejected():
 
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize("layers", [1, 2])
-def test_onnx_export_matches_torch(name, layers):
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_onnx_export_matches_torch(name, layers, activation):
+    # covers both decoder graphs (one autonomous LSTM node; unrolled nodes) and both head-bias paths
+    # (relu: the bias unit adds it; tanh: an Add), on freshly initialised weights
     torch.manual_seed(layers)
-    model = Codec(Arch(name, layers=layers, activation="relu" if name == "lstm-ffl" else "tanh"))
+    model = Codec(Arch(name, layers=layers, activation=activation))
     horizons = [20] if name in ("shred", "ae") else [18, 20, 25]
     data = {h: plans(32, h, h) * 1.2 for h in horizons}
     assert parity(model, encoder_model(model), decoder_model(model, 25), data) < 1e-5

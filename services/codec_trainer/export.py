@@ -3,17 +3,29 @@
     python -m services.codec_trainer.main train build --quick --out build/models-quick   # runs this
 
 The graphs are written by hand with `onnx.helper` from the torch weights rather than traced: the
-encoder uses the native ONNX LSTM op (one kernel per layer for the whole sequence), and the
-autoregressive decoder is unrolled into one native LSTM node (sequence length 1) per layer and
-step, which beats an unrolled cell of elementwise nodes (Concat, Gemm, Split, Sigmoid, Tanh, Mul,
-Add: about 11 nodes of 0.25..0.5 us each) by a third. What makes it small:
-  * the feedback of the decoder's output into its first layer is linear after the FFL activation, so
-    it is folded into that layer's weights (W_ih @ W_head); no per-step output layer is computed;
-  * LSTMP's projections are folded into the next matrices (W_hh @ W_hr, W_ih @ W_hr), so the graph
-    never projects inside the loop;
-  * the per-step outputs are mapped to input pairs once at the end by one MatMul over all steps;
+encoder uses the native ONNX LSTM op (one kernel per layer for the whole sequence). The decoder's
+cost at batch 1 is onnxruntime's per-node overhead, not arithmetic (measured on the 2-core dev box,
+medians of chained nodes): a session run costs about 4.3 us, an elementwise node 0.25..0.3 us, a Gemm
+0.35 us, a native LSTM node of sequence length 1 about 2.6 us with its bias input B and 2.0 us
+without it, while each further step inside one LSTM node costs only about 0.2 us. Hence:
   * with one layer and a linear output map (cell-lstm, LSTMP) the decoder is an autonomous
-    recurrence, h_tau = LSTM(h_tau-1; R = W_hh + W_ih W_head), so steps 2..H are one LSTM node.
+    recurrence, h_tau = LSTM(h_tau-1; R = W_hh + W_ih W_head): all steps are one LSTM node;
+  * otherwise (a relu/tanh FFL in the feedback, or two layers) every layer of every step is one native
+    LSTM node, the feedback phi(top) its input, with the output map folded into layer 0's weights
+    (W_ih W_head); no per-step output layer is computed. A cell built from elementwise nodes (Gemm,
+    Sigmoid, Split, 3 Mul, Add, Tanh, Relu: 9 nodes) is slower (3.5 us per step vs 2.85 us for
+    LSTM + Relu), and no ONNX activation is tanh(relu(.)), which a one-node recurrence with the relu
+    in the loop would need, so these decoders stay unrolled;
+  * no LSTM node gets a bias input: each layer has one extra "bias unit" whose output is 1 (its gates
+    get +SATURATE = 40 from itself, and sigmoid(40) = tanh(C_BIAS = 20) = 1.0 in float32; its cell input
+    is tanh(0) = 0), and the biases are R's column for it. That saves 0.6 us per node, 25 % of
+    lstm-ffl's and lstm-fflh's decode (15 and 30 us at H = 25);
+  * initial states and the first input come from the latent by one MatMul with a 0/1 selection
+    (exact), one Add of the constants and one Split; LSTMP's projections are folded into the next
+    matrices (W_hh W_hr, W_ih W_hr); the per-step outputs are mapped to input pairs once at the end by
+    one MatMul over all steps (the bias unit's row adds head_b when phi(1) = 1).
+What remains is the floor of this design: lstm-ffl runs 50 LSTM nodes (2 layers x 25 steps, strictly
+sequential because every step's input is the previous step's top output), about 100 us on their own.
 A variable-horizon decoder is unrolled for `max_horizon` steps; decoding H <= max_horizon takes the
 first H steps (the recurrence emits u(H-1), u(H-2), ... and does not depend on H otherwise).
 """
@@ -145,12 +157,165 @@ def encoder_model(model: Codec) -> onnx.ModelProto:
     return g.model(inputs, outputs, f"dmpc {a.name} encoder")
 
 
-def decoder_model(model: Codec, max_horizon: int = 25, fold: bool = True) -> onnx.ModelProto:
+# The bias unit (see the module docstring): its i, f, o gates get this pre-activation from its own output
+# 1 and saturate to exactly 1.0 in float32; its cell state stays C_BIAS, and tanh(C_BIAS) is 1.0 too.
+SATURATE = 40.0
+C_BIAS = 20.0
+
+
+def _with_bias_unit(w_in: np.ndarray, w_hh: np.ndarray, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (W, R), both (1, 4m, m) in ONNX gate order, for a layer of n units plus the bias unit (m = n + 1).
+
+    w_in (4n, k <= m) maps the first k columns of the input, w_hh (4n, n) the state, bias (4n,) is carried
+    by R's last column: R @ [h, 1] = W_hh h + b. The bias unit's own rows hold only SATURATE (i, f, o).
+    """
+    n = w_hh.shape[1]
+    m = n + 1
+    w, r = np.zeros((4 * m, m)), np.zeros((4 * m, m))
+    for gate in range(4):  # torch order i, f, g, o
+        rows, src = slice(gate * m, gate * m + n), slice(gate * n, (gate + 1) * n)
+        w[rows, :w_in.shape[1]] = w_in[src]
+        r[rows, :n] = w_hh[src]
+        r[rows, n] = bias[src]
+        if gate != 2:
+            r[gate * m + n, n] = SATURATE
+    return _onnx_gates(w)[None], _onnx_gates(r)[None]
+
+
+def _from_latent(g: _Graph, blocks: list[tuple[np.ndarray, np.ndarray]]) -> list[str]:
+    """Returns one tensor (r, B, m) per block (select (r, 10, m), offset (r, 1, m)): latent @ select + offset.
+
+    All blocks come from one MatMul (a 0/1 selection: exact), one Add and one Split.
+    """
+    select = np.concatenate([b[0] for b in blocks])
+    offset = np.concatenate([b[1] for b in blocks])
+    y = g.one("Add", [g.one("MatMul", ["latent", g.const(select)]), g.const(offset)])
+    if len(blocks) == 1:
+        return [y]
+    return g.op("Split", [y, g.const(np.array([len(b[0]) for b in blocks]))], len(blocks), axis=0)
+
+
+def _block(m: int, rows: int = 1, first: int = 0, count: int = 0, last: float = 0.0):
+    """Returns a (select, offset) block: row 0 gets latent[first:first + count] in its first columns, every
+    row `last` in column m - 1 (the bias unit's value)."""
+    select, offset = np.zeros((rows, LATENT, m)), np.zeros((rows, 1, m))
+    select[0, first + np.arange(count), np.arange(count)] = 1.0
+    offset[:, 0, m - 1] = last
+    return select, offset
+
+
+def _decoder_weights(model: Codec) -> dict:
+    """Returns the decoder's float64 weights with LSTMP's projections and the output feedback folded in."""
+    a, dec = model.arch, model.decoder
+    w_ih = [_np(p) for p in dec.w_ih]
+    w_hh = [_np(p) for p in dec.w_hh]
+    bias = [_np(p) for p in dec.b]
+    if a.proj:  # fold every projection into the matrices that consume it
+        w_hr = [_np(p) for p in dec.w_hr]
+        w_hh = [w_hh[k] @ w_hr[k] for k in range(a.layers)]
+        w_ih = [w_ih[0]] + [w_ih[k] @ w_hr[k - 1] for k in range(1, a.layers)]
+        head_w, head_b, phi = w_hr[-1], np.zeros(2), "identity"
+    else:
+        head_w, head_b = _np(model.head.weight), _np(model.head.bias)
+        phi = "identity" if a.name == "cell-lstm" else a.activation
+    # Feedback: u = head_w phi(top) + head_b enters layer 0 as W_ih0 u: fold it into layer 0.
+    return {"w_ih": w_ih, "w_hh": w_hh, "bias": bias, "head_w": head_w, "head_b": head_b, "phi": phi,
+            "fold_w": w_ih[0] @ head_w, "fold_b": bias[0] + w_ih[0] @ head_b}
+
+
+def _initial_blocks(a, m: int) -> tuple[list, tuple | None, bool]:
+    """Returns the (h, c) blocks of every layer, the first input's block and whether the first input is phi(h0).
+
+    The first input block holds u0 in its first columns (cell-lstm: u0 = 0). lstm-fflh starts as if the
+    latent were the previous top output, u0 = FFL(latent), so its first input is phi(h0) like every later one.
+    """
+    n = m - 1
+    if a.name == "cell-lstm":  # h0 = 0, c0 = latent, u0 = 0
+        h0, c0, u0 = _block(m, last=1.0), _block(m, count=n, last=C_BIAS), _block(m)
+    elif a.name in ("lstmp", "lstm-ffl"):  # h0 = 0, c0 = latent[:n], u0 = latent[n:]
+        h0, c0 = _block(m, last=1.0), _block(m, count=n, last=C_BIAS)
+        u0 = _block(m, first=n, count=LATENT - n)
+    else:  # lstm-fflh: h0 = latent, c0 = 0
+        h0, c0, u0 = _block(m, count=n, last=1.0), _block(m, last=C_BIAS), None
+    upper = [_block(m, last=1.0), _block(m, last=C_BIAS)] * (a.layers - 1)  # upper layers start at zero
+    states = [h0, c0] + upper
+    return states, u0, u0 is None
+
+
+def _emit_steps(g: _Graph, seq: str, wt: dict, m: int) -> None:
+    """Maps the per-step outputs phi([h, 1]) (Hmax, B, m) to steps (B, Hmax, 2) with one MatMul."""
+    head = np.concatenate([wt["head_w"].T, np.zeros((1, 2))])
+    one_stays_one = wt["phi"] in ("identity", "relu", "leaky_relu")  # phi(1) = 1: the bias unit adds head_b
+    if one_stays_one:
+        head[-1] = wt["head_b"]
+    out = g.one("MatMul", [seq, g.const(head)])
+    if not one_stays_one:
+        out = g.one("Add", [out, g.const(wt["head_b"])])
+    g.one("Transpose", [out], perm=[1, 0, 2])
+    g.nodes[-1].output[0] = "steps"
+
+
+def _lstm(g: _Graph, x: str, w: str, r: str, h: str, c: str, m: int, y: bool = False) -> tuple[str, str, str]:
+    """Returns (Y, h, c) of one native LSTM node without a bias input (the bias unit carries it)."""
+    g.op("LSTM", [x, w, r, "", "", h, c], 3, hidden_size=m)
+    if not y:
+        g.nodes[-1].output[0] = ""
+    return tuple(g.nodes[-1].output)
+
+
+def _autonomous_decoder(g: _Graph, a, wt: dict, m: int, max_horizon: int) -> None:
+    """One LSTM node for all steps: with one layer and a linear output the fed-back input is linear in h.
+
+    R = [W_hh + W_ih W_head | b_fold]; the first step's own input u0 and bias come in through X_1 = [u0, 1]
+    (weights [W_ih | b - b_fold]), every later X_t is 0. X is built with the initial states.
+    """
+    states, u0, from_top = _initial_blocks(a, m)
+    n = m - 1
+    k0 = LATENT - n if a.name in ("lstmp", "lstm-ffl") else 0  # the width of u0 (cell-lstm: u0 = 0)
+    w_in = np.zeros((4 * n, m))
+    if not from_top:
+        w_in[:, :k0] = wt["w_ih"][0][:, :k0]
+        w_in[:, k0] = wt["bias"][0] - wt["fold_b"]
+        select, offset = _block(m, rows=max_horizon, first=n, count=k0)
+        offset[0, 0, k0] = 1.0  # the first step's indicator
+    else:
+        select, offset = _block(m, rows=max_horizon)
+    x, h0, c0 = _from_latent(g, [(select, offset)] + states)
+    w, r = _with_bias_unit(w_in, wt["w_hh"][0] + wt["fold_w"], wt["fold_b"])
+    y, _, _ = _lstm(g, x, g.const(w), g.const(r), h0, c0, m, y=True)
+    g.nodes[-1].output[1] = g.nodes[-1].output[2] = ""
+    _emit_steps(g, g.one("Squeeze", [y, g.const(np.array([1]))]), wt, m)
+
+
+def _unrolled_decoder(g: _Graph, a, wt: dict, m: int, max_horizon: int) -> None:
+    """One LSTM node per layer and step; the top output phi([h, 1]) is the next step's input."""
+    states, u0, from_top = _initial_blocks(a, m)
+    pad = np.zeros((4 * (m - 1), 1))
+    fold = [g.const(t) for t in _with_bias_unit(np.hstack([wt["fold_w"], pad]), wt["w_hh"][0], wt["fold_b"])]
+    upper = [[g.const(t) for t in _with_bias_unit(np.hstack([wt["w_ih"][k], pad]), wt["w_hh"][k], wt["bias"][k])]
+             for k in range(1, a.layers)]
+    tensors = _from_latent(g, states + ([] if from_top else [u0]))
+    h, c = tensors[0:2 * a.layers:2], tensors[1:2 * a.layers:2]
+    if from_top:
+        x, layer0 = g.act(h[0], wt["phi"]), fold
+    else:
+        x = tensors[-1]
+        layer0 = [g.const(t) for t in _with_bias_unit(wt["w_ih"][0], wt["w_hh"][0], wt["bias"][0])]
+    tops = []
+    for _ in range(max_horizon):
+        _, h[0], c[0] = _lstm(g, x, *layer0, h[0], c[0], m)
+        for k in range(1, a.layers):
+            _, h[k], c[k] = _lstm(g, h[k - 1], *upper[k - 1], h[k], c[k], m)
+        x, layer0 = g.act(h[-1], wt["phi"]), fold
+        tops.append(x)
+    _emit_steps(g, g.one("Concat", tops, axis=0), wt, m)
+
+
+def decoder_model(model: Codec, max_horizon: int = 25) -> onnx.ModelProto:
     """Returns the decoder graph: latent (B, 10) -> plans (B, H, 2) (fixed H) or steps (B, max_horizon, 2).
 
     For the LSTM decoders, steps[:, tau - 1] is the output of decoder step tau = u(H - tau); the runtime
-    takes the first H steps and reverses them. Each layer of each step is one native ONNX LSTM node
-    with sequence length 1, whose state outputs (1, B, n) feed the next node directly.
+    takes the first H steps and reverses them.
     """
     a, g = model.arch, _Graph()
     if a.name in FIXED_HORIZON:
@@ -160,80 +325,13 @@ def decoder_model(model: Codec, max_horizon: int = 25, fold: bool = True) -> onn
         return g.model([helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])],
                        [helper.make_tensor_value_info("plans", TensorProto.FLOAT, ["B", a.horizon, 2])],
                        f"dmpc {a.name} decoder")
-    dec, n, layers = model.decoder, a.hidden, a.layers
-    w_ih = [_np(p) for p in dec.w_ih]
-    w_hh = [_np(p) for p in dec.w_hh]
-    bias = [_np(p) for p in dec.b]
-    if a.proj:  # fold every projection into the matrices that consume it
-        w_hr = [_np(p) for p in dec.w_hr]
-        w_hh = [w_hh[k] @ w_hr[k] for k in range(layers)]
-        w_ih = [w_ih[0]] + [w_ih[k] @ w_hr[k - 1] for k in range(1, layers)]
-        head_w, head_b, phi = w_hr[-1], np.zeros(2), "identity"
-    else:
-        head_w, head_b = _np(model.head.weight), _np(model.head.bias)
-        phi = "identity" if a.name == "cell-lstm" else a.activation
-    # Feedback: u_tau = head_w phi(top_tau) + head_b enters layer 0 as W_ih0 u: fold it into layer 0.
-    fold_w, fold_b = w_ih[0] @ head_w, bias[0] + w_ih[0] @ head_b
-
-    def weights(w: np.ndarray) -> str:  # (4n, k) torch order -> (1, 4n, k) ONNX order
-        return g.const(_onnx_gates(w)[None])
-
-    def biases(b: np.ndarray) -> str:
-        return g.const(np.concatenate([_onnx_gates(b[:, None])[:, 0], np.zeros(4 * n)])[None])
-
-    def lstm(x: str, w: str, r: str, b: str, h: str | None = None, c: str | None = None) -> tuple[str, str]:
-        _, h_new, c_new = g.op("LSTM", [x, w, r, b] + (["", h, c] if h else []), 3, hidden_size=n)
-        g.nodes[-1].output[0] = ""  # Y is not needed, only the states (1, B, n)
-        return h_new, c_new
-
-    zl = g.one("Unsqueeze", ["latent", g.const(np.array([0]))])  # (1, B, 10)
-    r = [weights(w) for w in w_hh]
-    if a.name == "cell-lstm":  # u0 = 0, h0 = 0, c0 = latent
-        zeros = g.one("Mul", [zl, g.const(np.zeros(1))])
-        state = [lstm(zeros, g.const(np.zeros((1, 4 * n, LATENT))), r[0], biases(bias[0]), zeros, zl)]
-    elif a.name in ("lstmp", "lstm-ffl"):  # h0 = 0, c0 = latent[:n], u0 = latent[n:]
-        c_in, u0 = g.op("Split", [zl, g.const(np.array([n, LATENT - n]))], 2, axis=2)
-        zeros = g.one("Mul", [c_in, g.const(np.zeros(1))])
-        state = [lstm(u0, weights(w_ih[0]), r[0], biases(bias[0]), zeros, c_in)]
-    else:  # lstm-fflh: h0 = latent, c0 = 0, u0 = FFL(latent): as if the latent were the previous top output
-        zeros = g.one("Mul", [zl, g.const(np.zeros(1))])
-        state = [lstm(g.act(zl, phi), weights(fold_w), r[0], biases(fold_b), zl, zeros)]
-    w_up = [""] + [weights(w_ih[k]) for k in range(1, layers)]
-    b_up = [""] + [biases(bias[k]) for k in range(1, layers)]
-    for k in range(1, layers):  # upper layers start from zero states
-        state.append(lstm(state[k - 1][0], w_up[k], r[k], b_up[k]))
-    if layers == 1 and phi == "identity" and fold:
-        # Autonomous recurrence: with one layer and a linear output map, the fed-back input is linear in
-        # h, so steps 2..H are one LSTM with R = W_hh + W_ih W_head and no input: one node for all steps.
-        h1, c1 = state[0]
-        xz = g.one("Expand", [g.one("Mul", [h1, g.const(np.zeros(1))]), g.const(np.array([max_horizon - 1, 1, 1]))])
-        y, _, _ = g.op("LSTM", [xz, g.const(np.zeros((1, 4 * n, n))), weights(w_hh[0] + fold_w), biases(fold_b), "",
-                                h1, c1], 3, hidden_size=n)
-        g.nodes[-1].output[1] = g.nodes[-1].output[2] = ""
-        rest = g.one("Squeeze", [y, g.const(np.array([1]))])  # (Hmax - 1, B, n)
-        seq = g.one("Transpose", [g.one("Concat", [h1, rest], axis=0)], perm=[1, 0, 2])
-        g.one("Add", [g.one("MatMul", [seq, g.const(head_w.T)]), g.const(head_b)])
-        g.nodes[-1].output[0] = "steps"
-        return g.model([helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])],
-                       [helper.make_tensor_value_info("steps", TensorProto.FLOAT, ["B", max_horizon, 2])],
-                       f"dmpc {a.name} decoder, one LSTM node for steps 2..{max_horizon}")
-    tops = [g.act(state[-1][0], phi)]
-    w0, b0 = weights(fold_w), biases(fold_b)
-    if not fold:  # compute u = head(phi(top)) each step, as torch does (2 more nodes per step)
-        w0, b0, head_wt, head_bt = weights(w_ih[0]), biases(bias[0]), g.const(head_w.T), g.const(head_b)
-    for _ in range(1, max_horizon):
-        x = tops[-1] if fold else g.one("Add", [g.one("MatMul", [tops[-1], head_wt]), head_bt])
-        new = [lstm(x, w0, r[0], b0, *state[0])]
-        for k in range(1, layers):
-            new.append(lstm(new[k - 1][0], w_up[k], r[k], b_up[k], *state[k]))
-        state = new
-        tops.append(g.act(state[-1][0], phi))
-    seq = g.one("Transpose", [g.one("Concat", tops, axis=0)], perm=[1, 0, 2])  # (B, Hmax, n)
-    g.one("Add", [g.one("MatMul", [seq, g.const(head_w.T)]), g.const(head_b)])  # all outputs at once
-    g.nodes[-1].output[0] = "steps"
+    wt, m = _decoder_weights(model), a.hidden + 1
+    autonomous = a.layers == 1 and wt["phi"] == "identity"
+    (_autonomous_decoder if autonomous else _unrolled_decoder)(g, a, wt, m, max_horizon)
+    kind = "one LSTM node for all" if autonomous else "one LSTM node per layer and step,"
     return g.model([helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])],
                    [helper.make_tensor_value_info("steps", TensorProto.FLOAT, ["B", max_horizon, 2])],
-                   f"dmpc {a.name} decoder, unrolled for {max_horizon} steps")
+                   f"dmpc {a.name} decoder, {kind} {max_horizon} steps")
 
 
 def parity_report(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto,
@@ -292,7 +390,10 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
     encoder, decoder = encoder_model(model), decoder_model(model, max_horizon)
     report = parity_report(model, encoder, decoder, held_out)
     # 1e-5, unless torch's own float32 rounding is already of that size (a trained LSTM decoder with
-    # cell states of 20 over 25 steps): then twice that floor. An export bug is orders larger.
+    # cell states of 20 over 25 steps): then twice that floor. An export bug is orders larger. Shipped
+    # lstm-ffl (cell states up to 24.9, whose float32 spacing is 1.9e-6, carried through 50 cells):
+    # onnxruntime is 8.6e-6 from the float64 model, torch float32 9.9e-6, so the two float32 results,
+    # rounding differently (MLAS vs torch kernels, folded weights), are 1.15e-5 apart.
     limit = max(tolerance, 2.0 * report["torch_float32_noise"])
     if not report["scaled"] <= limit:
         raise RuntimeError(f"{a.name}: onnxruntime differs from torch by {report['scaled']:.2e} > {limit:.1e}")
