@@ -9,9 +9,10 @@ on one thread with spinning off, so a codec never competes with the solver for t
 
 Horizons: shred and ae decode the H they were trained for (20). The LSTM decoders rebuild the plan
 backwards (step tau emits u(H - tau)), so the first H steps of one recurrence serve every H; the
-graph is unrolled for the manifest's largest H (25: the trained 20..25) and accepts H from 18
-(the paper's shortest test horizon) up to that. Longer horizons need only a re-export with
-`dmpc train export --max-horizon`, no retraining.
+graph is unrolled for 25 steps (the trained 20..25) and accepts H from 18 (the paper's shortest test
+horizon) up to that; a second graph unrolled for 30 steps (manifest `decoders`) serves 26..30, the
+paper's longest test horizon, so the common horizons do not pay for the longer unroll. Other ranges
+need only a re-export (`dmpc train export --max-horizon/--long-horizon`), no retraining.
 """
 
 from __future__ import annotations
@@ -99,23 +100,39 @@ class OnnxCodec:
             raise CodecError(f"codec bundle {bundle}: bad horizon range or latent size in manifest")
         self.horizons = (lo, hi)
         self._upper = self.box.upper  # float64 (2,): the denormalisation factor
+        try:  # decoders: the shortest graph that covers H runs (fewer unrolled steps)
+            listed = m.get("decoders") or [{"file": "decoder.onnx", "steps": hi}]
+            files = sorted((int(d["steps"]), str(d["file"])) for d in listed)
+        except (KeyError, TypeError, ValueError) as err:
+            raise CodecError(f"codec bundle {bundle}: manifest `decoders` malformed ({err})") from None
+        if files[-1][0] != hi or any(f not in m["files"] for _, f in files):
+            raise CodecError(f"codec bundle {bundle}: manifest `decoders` do not match horizon_range and files")
         try:
             self._enc = session(str(self.bundle / "encoder.onnx"))
-            self._dec = session(str(self.bundle / "decoder.onnx"))
+            self._decoders = [(steps, session(str(self.bundle / f))) for steps, f in files]
         except Exception as err:  # onnxruntime raises its own types for unreadable or invalid graphs
             raise CodecError(f"codec bundle {bundle}: cannot load ONNX ({type(err).__name__}: {err})") from None
+        self._dec = self._decoders[0][1]
         self._check_graphs()
 
     def _check_graphs(self) -> None:
         enc_in, enc_out = self._enc.get_inputs(), self._enc.get_outputs()
-        dec_in, dec_out = self._dec.get_inputs(), self._dec.get_outputs()
         want_out = "steps" if self.reverse else "plans"
         ok = ([i.name for i in enc_in] == ["plans"] and [o.name for o in enc_out] == ["latent"]
-              and [i.name for i in dec_in] == ["latent"] and [o.name for o in dec_out] == [want_out]
-              and enc_out[0].shape[-1] == self.size and dec_in[0].shape[-1] == self.size)
-        steps = dec_out[0].shape[1] if len(dec_out) == 1 and len(dec_out[0].shape) == 3 else None
-        if not ok or steps != self.horizons[1]:
+              and enc_out[0].shape[-1] == self.size)
+        for want_steps, dec in self._decoders:
+            dec_in, dec_out = dec.get_inputs(), dec.get_outputs()
+            steps = dec_out[0].shape[1] if len(dec_out) == 1 and len(dec_out[0].shape) == 3 else None
+            ok = ok and ([i.name for i in dec_in] == ["latent"] and [o.name for o in dec_out] == [want_out]
+                         and dec_in[0].shape[-1] == self.size and steps == want_steps)
+        if not ok:
             raise CodecError(f"codec bundle {self.bundle}: ONNX inputs/outputs do not match the manifest")
+
+    def _decoder(self, horizon: int):
+        for steps, dec in self._decoders:
+            if steps >= horizon:
+                return dec
+        raise CodecError(f"{self.name}: horizon {horizon} beyond every decoder")
 
     def supports(self, horizon: int) -> bool:
         return self.horizons[0] <= horizon <= self.horizons[1]
@@ -140,7 +157,8 @@ class OnnxCodec:
         """Returns plans (B, H, 2) in physical units; raises CodecError for a bad latent or horizon."""
         self._check_horizon(horizon)
         z = self._latents32(latents)
-        out = self._dec.run(None, {"latent": z})[0]
+        dec = self._dec if len(self._decoders) == 1 else self._decoder(horizon)
+        out = dec.run(None, {"latent": z})[0]
         if self.reverse:
             out = out[:, :horizon][:, ::-1]
         if not np.isfinite(out).all():

@@ -49,7 +49,8 @@ def bundles(tmp_path_factory) -> Path:
         model = Codec(Arch(name))
         horizons = [20] if name in FIXED_HORIZON else [20, 25]
         held = {h: smooth_plans(16, h, h).astype(np.float32) for h in horizons}
-        export(model, root / name, {"horizons": horizons, "validation_loss": 0.1, "data_fingerprint": "test"}, held)
+        export(model, root / name, {"horizons": horizons, "validation_loss": 0.1, "data_fingerprint": "test"}, held,
+               long_horizon=30)
     export_pca(smooth_plans(200, 20), root / "pca10", {"data_fingerprint": "test"})
     return root
 
@@ -117,11 +118,14 @@ def test_onnx_codec_round_trip_shapes_and_dtype(bundles, name):
 def test_variable_horizon_decoders_share_one_recurrence(bundles, name):
     codec = make_codec(name, models_dir=bundles)
     z = codec.encode(smooth_plans(2, 23))
-    # Reverse order: the decoder emits u(H-1), u(H-2), ...; H = 20 is the tail of H = 25.
+    # Reverse order: the decoder emits u(H-1), u(H-2), ...; H = 20 is the tail of H = 25, and of H = 30,
+    # which the second (30-step) graph decodes.
     assert np.allclose(codec.decode(z, 25)[:, 5:], codec.decode(z, 20), atol=1e-6)
-    assert codec.supports(18) and codec.supports(25) and not codec.supports(26) and not codec.supports(17)
+    assert np.allclose(codec.decode(z, 30)[:, 10:], codec.decode(z, 20), atol=1e-6)
+    assert codec.decode(z, 26).shape == (2, 26, 2)
+    assert codec.supports(18) and codec.supports(30) and not codec.supports(31) and not codec.supports(17)
     with pytest.raises(CodecError, match="horizon"):
-        codec.decode(z, 26)
+        codec.decode(z, 31)
 
 
 @pytest.mark.parametrize("name", ["shred", "ae"])
@@ -172,9 +176,18 @@ def test_corrupt_onnx_file_is_a_load_error(bundles, tmp_path):
 def test_manifest_that_does_not_match_the_graphs_is_a_load_error(bundles, tmp_path):
     folder = _copy(bundles, "cell-lstm", tmp_path)
     manifest = json.loads((folder / "manifest.json").read_text())
-    manifest["horizon_range"] = [18, 30]  # the decoder is unrolled for 25 steps only
+    manifest["horizon_range"] = [18, 35]  # the longest decoder is unrolled for 30 steps only
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CodecError, match="do not match"):
+        OnnxCodec(folder)
+    manifest["horizon_range"] = [18, 30]
+    manifest["decoders"] = [{"file": "decoder.onnx", "steps": 30}]  # claims 30 steps of the 25-step graph
     (folder / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(CodecError, match="do not match the manifest"):
+        OnnxCodec(folder)
+    manifest["decoders"] = [{"file": "decoder_h40.onnx", "steps": 30}]  # a file the manifest does not list
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CodecError, match="do not match horizon_range and files"):
         OnnxCodec(folder)
     (folder / "manifest.json").write_text("{broken")
     with pytest.raises(CodecError, match="not valid JSON"):

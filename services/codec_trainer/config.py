@@ -53,7 +53,9 @@ class TrainConfig(BaseModel):
     workers: int = Field(2, ge=1, le=64, description="codecs trained in parallel (one torch thread each)")
     seed: int = Field(0, ge=0)
     min_horizon: int = Field(18, ge=2, description="smallest H the variable-horizon decoders accept")
-    max_horizon: int = Field(25, ge=2, description="decoder unrolled to this H (largest accepted)")
+    max_horizon: int = Field(25, ge=2, description="decoder unrolled to this H (the trained range's end)")
+    long_horizon: int = Field(30, ge=0, description="a second decoder unrolled to this H serves max_horizon+1.."
+                              "long_horizon (the paper tests up to 30); 0: none")
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
@@ -62,6 +64,8 @@ class TrainConfig(BaseModel):
             raise ValueError(f"unknown codecs {sorted(unknown)}; known: {', '.join(NAMES)}")
         if self.min_horizon > self.max_horizon:
             raise ValueError("min_horizon must be <= max_horizon")
+        if self.long_horizon and self.long_horizon <= self.max_horizon:
+            raise ValueError("long_horizon must be 0 or above max_horizon")
         return self
 
 

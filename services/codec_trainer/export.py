@@ -335,18 +335,20 @@ def decoder_model(model: Codec, max_horizon: int = 25) -> onnx.ModelProto:
 
 
 def parity_report(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto,
-                  data: dict[int, np.ndarray]) -> dict[str, float]:
+                  data: dict[int, np.ndarray], decode_horizon: int | None = None) -> dict[str, float]:
     """Returns the largest onnxruntime-vs-torch differences on held-out data: absolute and scaled.
 
     `scaled` is max |ort - torch| / max(1, |torch|): absolute for plans (normalised, |u| <= 1) and
     relative for large latents (an LSTM cell state of 20 has a float32 spacing of 2e-6).
     `torch_float32_noise` is how far torch's own float32 result is from the same model in float64.
+    decode_horizon: decode every latent to this H instead of its plan's (the long decoder, H beyond the data).
     """
     enc, dec = session(encoder.SerializeToString()), session(decoder.SerializeToString())
     out = {"latent_max_abs": 0.0, "plan_max_abs": 0.0, "scaled": 0.0, "torch_float32_noise": 0.0}
     model.eval()
     exact = copy.deepcopy(model).double()  # the same model in float64: its float32 rounding floor
-    for horizon, plans in data.items():
+    for plan_horizon, plans in data.items():
+        horizon = decode_horizon or plan_horizon
         x = plans.astype(np.float32)
         with torch.no_grad():
             z_t = model.encode(torch.from_numpy(x))
@@ -382,24 +384,46 @@ def versions() -> dict[str, str]:
             "onnx": onnx.__version__, "onnxruntime": ort.__version__}
 
 
-def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarray], max_horizon: int = 25,
-           min_horizon: int = 18, tolerance: float = 1e-5) -> dict:
-    """Returns the manifest written to out_dir with encoder.onnx and decoder.onnx; raises if parity fails."""
-    a = model.arch
-    fixed = a.name in FIXED_HORIZON
-    encoder, decoder = encoder_model(model), decoder_model(model, max_horizon)
-    report = parity_report(model, encoder, decoder, held_out)
+def _parity_limit(report: dict, tolerance: float) -> float:
     # 1e-5, unless torch's own float32 rounding is already of that size (a trained LSTM decoder with
     # cell states of 20 over 25 steps): then twice that floor. An export bug is orders larger. Shipped
     # lstm-ffl (cell states up to 24.9, whose float32 spacing is 1.9e-6, carried through 50 cells):
     # onnxruntime is 8.6e-6 from the float64 model, torch float32 9.9e-6, so the two float32 results,
     # rounding differently (MLAS vs torch kernels, folded weights), are 1.15e-5 apart.
-    limit = max(tolerance, 2.0 * report["torch_float32_noise"])
+    return max(tolerance, 2.0 * report["torch_float32_noise"])
+
+
+def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarray], max_horizon: int = 25,
+           min_horizon: int = 18, long_horizon: int = 0, tolerance: float = 1e-5) -> dict:
+    """Returns the manifest written to out_dir with encoder.onnx and decoder.onnx; raises if parity fails.
+
+    long_horizon > max_horizon adds decoder_h<long>.onnx for H = max_horizon + 1 .. long_horizon, so the
+    common horizons keep the shorter (faster) graph; its parity decodes the held-out latents to long_horizon.
+    """
+    a = model.arch
+    fixed = a.name in FIXED_HORIZON
+    encoder, decoder = encoder_model(model), decoder_model(model, max_horizon)
+    report = parity_report(model, encoder, decoder, held_out)
+    decoders = {"decoder.onnx": max_horizon}
+    long = None
+    if not fixed and long_horizon > max_horizon:
+        long = decoder_model(model, long_horizon)
+        long_report = parity_report(model, encoder, long, held_out, decode_horizon=long_horizon)
+        if not long_report["scaled"] <= _parity_limit(long_report, tolerance):
+            raise RuntimeError(f"{a.name}: the H = {long_horizon} decoder differs from torch by {long_report['scaled']:.2e}")
+        decoders[f"decoder_h{long_horizon}.onnx"] = long_horizon
+        report = {**report, "long_decoder": long_report}
+    limit = _parity_limit(report, tolerance)
     if not report["scaled"] <= limit:
         raise RuntimeError(f"{a.name}: onnxruntime differs from torch by {report['scaled']:.2e} > {limit:.1e}")
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx.save(encoder, out_dir / "encoder.onnx")
     onnx.save(decoder, out_dir / "decoder.onnx")
+    stale = [f for f in out_dir.glob("decoder_h*.onnx") if f.name not in decoders]
+    for f in stale:  # a long decoder of an earlier export with another long_horizon
+        f.unlink()
+    if long is not None:
+        onnx.save(long, out_dir / f"decoder_h{long_horizon}.onnx")
     manifest = {
         "format": "dmpc-codec/1",
         "kind": "onnx",
@@ -409,8 +433,9 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
         "latent_size": LATENT,
         "latent_dtype": "<f4",
         "horizons_trained": sorted(int(h) for h in info.get("horizons", [a.horizon])),
-        "horizon_range": [a.horizon, a.horizon] if fixed else [min_horizon, max_horizon],
+        "horizon_range": [a.horizon, a.horizon] if fixed else [min_horizon, max(decoders.values())],
         "decoder_output": "plans" if fixed else "reverse_steps",
+        "decoders": [{"file": f, "steps": a.horizon if fixed else k} for f, k in decoders.items()],
         "normalisation": {"kind": "input_box", "divide_by": info.get("box_upper", [1.0, 1.0])},
         "validation_loss": info.get("validation_loss"),
         "parity_max_abs": max(report["latent_max_abs"], report["plan_max_abs"]),
@@ -420,7 +445,7 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
         "training": info.get("training", {}),
         "versions": versions(),
         "files": {f: {"sha256": sha256(out_dir / f), "bytes": (out_dir / f).stat().st_size}
-                  for f in ("encoder.onnx", "decoder.onnx")},
+                  for f in ("encoder.onnx", *decoders)},
     }
     (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest

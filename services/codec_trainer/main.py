@@ -112,7 +112,7 @@ def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]
         rec["training"] = {**rec["training"], "scaled": scaled(config)}
         try:
             m = export(model, config.out / name, rec, held_out(name, plans, box_upper, config.train),
-                       config.train.max_horizon, config.train.min_horizon)
+                       config.train.max_horizon, config.train.min_horizon, config.train.long_horizon)
         except RuntimeError as err:  # a parity failure: report it, keep the other codecs
             print(f"export: {name} FAILED: {err}", file=sys.stderr)
             continue
@@ -136,8 +136,8 @@ def _build_config(args) -> BuildConfig:
     changes: dict = {}
     if args.codecs:
         changes["codecs"] = tuple(args.codecs.split(","))
-    for flag in ("max_horizon", "search_seconds", "train_seconds", "trials"):
-        if getattr(args, flag, None):
+    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials"):
+        if getattr(args, flag, None) is not None:
             changes[flag] = getattr(args, flag)
     if changes:
         config = config.model_copy(update={"train": TrainConfig(**{**config.train.model_dump(), **changes})})
@@ -155,6 +155,8 @@ def train_cli(argv: list[str]) -> int:
         s.add_argument("--quick", action="store_true", help="the CI variant: a few scenarios and epochs")
         s.add_argument("--codecs", default=None, help="comma-separated subset of the six learned codecs")
         s.add_argument("--max-horizon", type=int, default=None, help="unroll the LSTM decoders to this H (default 25)")
+        s.add_argument("--long-horizon", type=int, default=None,
+                       help="add a second LSTM decoder for H up to this (default 30; 0: none)")
         s.add_argument("--search-seconds", type=float, default=None, help="Optuna time box per codec")
         s.add_argument("--train-seconds", type=float, default=None, help="final training time box per codec")
         s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
