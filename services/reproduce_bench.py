@@ -11,10 +11,12 @@ rates move with the load.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -23,7 +25,7 @@ from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.formation import DT_S
 from dmpc.scenarios import test_scenario
-from services.reproduce import BATCH_SCENARIOS, T_END_S
+from services.reproduce import BATCH_SCENARIOS, ROOT, T_END_S
 
 PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
 
@@ -69,6 +71,37 @@ def projected_seconds(rate_n2: float, rate_n4: float, lossy_factor: float, worke
     return out
 
 
+def measured_table_h20(log: Path) -> list[str]:
+    """Returns rows with the wall time of the table-h20 runs in `log` and their scaling to the paper's 200 scenarios.
+
+    A run's wall_seconds is its batch's wall time divided by the batch size, in a worker sharing the machine
+    with the others, so their sum over runs divided by the workers is the experiment's wall time.
+    """
+    if not log.exists():
+        return []
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip().startswith("{")]
+    cells: dict[tuple[str, int], list[float]] = {}
+    for r in records:
+        cells.setdefault((r["codec"], r["agents"]), []).append(r["wall_seconds"])
+    if not cells:
+        return []
+    workers = min(2, os.cpu_count() or 1)
+    per_n = {n: sum(np.mean(v) for (c, m), v in cells.items() if m == n) for n in sorted({m for _, m in cells})}
+    codecs = sorted({c for c, _ in cells})
+    runs = min(len(v) for v in cells.values())
+    rows = ["", f"Measured: `dmpc reproduce table-h20 --scenarios {runs}` ({len(records)} runs in {log}), {len(codecs)} codecs,",
+            f"{workers} workers on this machine. Mean worker seconds per run, summed over codecs, times the paper's",
+            f"{PAPER_SCENARIOS} scenarios, divided by the {workers} workers (ONNX encode/decode included):", "",
+            "| N | T_end s | worker seconds per run (mean over codecs) | full-scale minutes |", "|---|---|---|---|"]
+    total = 0.0
+    for n, secs in per_n.items():
+        minutes = secs * PAPER_SCENARIOS / workers / 60
+        total += minutes
+        rows.append(f"| {n} | {T_END_S[n]:.0f} | {secs / len(codecs):.2f} | {minutes:.0f} |")
+    rows.append(f"| all | | | {total:.0f} (target: 60) |")
+    return rows
+
+
 def markdown(quick: bool) -> list[str]:
     """Returns the BENCHMARKS.md rows: batched vs one at a time, and the projected table-h20 wall time."""
     scenarios, window_s, repeats = (4, 10.0, 1) if quick else (12, 40.0, 3)
@@ -101,7 +134,7 @@ def markdown(quick: bool) -> list[str]:
     rows += [f"| {n} | {s / 60:.0f} |" for n, s in per_n.items()]
     rows.append(f"| all | {total_min:.0f} (target: 60) |")
     print(rows[-1], file=sys.stderr)
-    return rows
+    return rows + measured_table_h20(ROOT / "results" / "table-h20" / "runs.jsonl")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -131,7 +131,20 @@ def discussion(records: dict[str, list[dict]], models: Path) -> list[str]:
                 f"**The autoencoder is the least reliable codec here**: {bad} of {len(ae)} runs end above 1e-6 (max "
                 f"{max(ae):.1e}), while its median is {np.median(ae):.1e}; the paper's AE is steady at 3e-10. Its mean is "
                 "dominated by those runs; the max/min columns show the spread.")
-    if records.get("table-channel"):
+    ch = records.get("table-channel", [])
+    if ch:
+        none = [r for r in ch if r["codec"] == "none" and r["info_received"] < 0.5]
+        if none:
+            worst = max(none, key=lambda r: r["final_cost"])
+            paras.append(
+                f"**Starved full communication still converges in our model**: with {100 * worst['info_received']:.0f} % "
+                f"info received (N = {worst['agents']} / p_bar = {worst['iterations']}) `none` ends at a value function of "
+                f"{worst['final_cost']:.1e}. The model delivers what misses its iteration in the next one, and an agent "
+                "keeps its last view of a peer's plan, so stale but exact plans still drive the team to the goal; the "
+                "paper's Pis received 0 to 0.02 % there. The paper's two N = 8 cases with nearly the same traffic (H = 20 / "
+                "p_bar = 12: 8 x 349 B x 12 = 33.5 kB per step; H = 25 / p_bar = 10: 8 x 429 B x 10 = 34.3 kB) received "
+                "0.02 % and 31 %, a difference the traffic alone does not explain (the CPU time per iteration on the Pis "
+                "is the likely other half); a channel model gives both about the same share.")
         paras.append(
             f"**The channel is a model, not the paper's Wi-Fi.** `table-channel` uses a shared medium ({CHANNEL}: rate in "
             "bit/s, per-packet airtime overhead in s, loss probability, jitter), chosen so that full plans (349 bytes per "
