@@ -50,8 +50,9 @@ schemas: setup
 swarm: setup
 	$(VENV)/bin/dmpc swarm --agents 4 --mode realtime --duration 60 --out runs/swarm
 
+# The paper's scale takes about 4 hours on 2 cores; `make reproduce SCENARIOS=20` caps every table cell.
 reproduce: setup
-	$(VENV)/bin/dmpc reproduce all
+	$(VENV)/bin/dmpc reproduce all $(if $(SCENARIOS),--scenarios $(SCENARIOS))
 
 images:
 	docker buildx build --platform linux/amd64,linux/arm64 --target runtime -t dmpc-agent:latest .
