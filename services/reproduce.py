@@ -316,7 +316,8 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
         rows = []
         for (c, h), ys in sorted(by_codec.items()):
             ys = np.sort(ys)
-            rows.append([c, h, len(ys), float(np.median(ys)), float(np.max(ys)), float(np.mean(ys < 1e-3))])
+            rows.append([c, h, len(ys), float(np.median(ys)), float(np.max(ys)), f"{100 * np.mean(ys < 1e-9):.0f}",
+                         f"{100 * np.mean(ys < 1e-3):.0f}"])
             ax = axes[0] if h == 20 else axes[1]
             if h == 20 or c in VARIABLE_H:
                 ax.step(ys, np.arange(1, len(ys) + 1) / len(ys), where="post", label=f"{c}" if h == 20 else f"{c} H={h}")
@@ -330,8 +331,8 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
         fig.tight_layout()
         fig.savefig(out_dir / f"{name}.png", dpi=110)
         plt.close(fig)
-        return _write_table(out_dir / name, ["codec", "H", "runs", "median y-error m", "max y-error m", "share below 1 mm"],
-                            rows, name)
+        return _write_table(out_dir / name, ["codec", "H", "runs", "median y-error m", "max y-error m", "% below 1e-9 m",
+                                             "% below 1 mm"], rows, name)
     groups = {}
     for r in records:
         groups.setdefault((r["codec"], r["horizon"], r["agents"]), []).append(r["final_cost"])

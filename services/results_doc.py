@@ -83,16 +83,19 @@ def findings(records: dict[str, list[dict]]) -> list[str]:
                        + "; the paper's: " + ", ".join(paper) + ".")
     cdf = [r for r in records.get("cdf-y", []) if r["horizon"] == 20]
     if cdf:
-        share = {c: float(np.mean([r["final_y_error"] < 1e-3 for r in cdf if r["codec"] == c]))
-                 for c in sorted({r["codec"] for r in cdf})}
-        out.append("Share of runs with |y-error| below 1 mm at 300 s, H = 20: "
-                   + ", ".join(f"{c} {100 * v:.0f} %" for c, v in sorted(share.items(), key=lambda kv: -kv[1])) + ".")
+        codecs = sorted({r["codec"] for r in cdf})
+        median = {c: float(np.median([r["final_y_error"] for r in cdf if r["codec"] == c])) for c in codecs}
+        below = {c: float(np.mean([r["final_y_error"] < 1e-9 for r in cdf if r["codec"] == c])) for c in codecs}
+        mm = {c: float(np.mean([r["final_y_error"] < 1e-3 for r in cdf if r["codec"] == c])) for c in codecs}
+        out.append("Lateral error at 300 s, H = 20, median (share below 1e-9 m, share below 1 mm): "
+                   + ", ".join(f"{c} {median[c]:.0e} m ({100 * below[c]:.0f} %, {100 * mm[c]:.0f} %)"
+                               for c in sorted(codecs, key=median.get)) + ".")
     ch = records.get("table-channel", [])
     if ch:
         parts = []
         for n, h, p in sorted({(r["agents"], r["horizon"], r["iterations"]) for r in ch}):
             cell = ", ".join(f"{c} {100 * _mean(ch, 'info_received', agents=n, horizon=h, iterations=p, codec=c):.1f} %"
-                             f" (paper {PAPER_CHANNEL.get((n, h, p, c), float('nan')):.1f})"
+                             f" (paper {PAPER_CHANNEL.get((n, h, p, c), float('nan')):.2f})"
                              for c in ("none", "shred", "lstm-fflh")
                              if any(r["codec"] == c and (r["agents"], r["horizon"], r["iterations"]) == (n, h, p) for r in ch))
             parts.append(f"N = {n} / H = {h} / p_bar = {p}: {cell}")
@@ -135,13 +138,14 @@ def discussion(records: dict[str, list[dict]], models: Path) -> list[str]:
     if ch:
         none = [r for r in ch if r["codec"] == "none" and r["info_received"] < 0.5]
         if none:
-            worst = max(none, key=lambda r: r["final_cost"])
+            worst = min(none, key=lambda r: r["info_received"])
+            paper = PAPER_CHANNEL.get((worst["agents"], worst["horizon"], worst["iterations"], "none"), float("nan"))
             paras.append(
                 f"**Starved full communication still converges in our model**: with {100 * worst['info_received']:.0f} % "
                 f"info received (N = {worst['agents']} / p_bar = {worst['iterations']}) `none` ends at a value function of "
                 f"{worst['final_cost']:.1e}. The model delivers what misses its iteration in the next one, and an agent "
                 "keeps its last view of a peer's plan, so stale but exact plans still drive the team to the goal; the "
-                "paper's Pis received 0 to 0.02 % there. The paper's two N = 8 cases with nearly the same traffic (H = 20 / "
+                f"paper's Pis received {paper:.2f} % there. The paper's two N = 8 cases with nearly the same traffic (H = 20 / "
                 "p_bar = 12: 8 x 349 B x 12 = 33.5 kB per step; H = 25 / p_bar = 10: 8 x 429 B x 10 = 34.3 kB) received "
                 "0.02 % and 31 %, a difference the traffic alone does not explain (the CPU time per iteration on the Pis "
                 "is the likely other half); a channel model gives both about the same share.")
@@ -152,11 +156,18 @@ def discussion(records: dict[str, list[dict]], models: Path) -> list[str]:
             "as on the paper's Wi-Fi, while 10-number latents (about 70 bytes) fit. Full communication then collapses as in "
             "the paper; where our numbers differ in size, the model's rate and overhead decide it, not the Pis' CPUs. The "
             "experiment on real processes below (network namespaces, tbf-shaped links) adds CPU time and TCP behaviour.")
-    paras.append(
-        "**Scale.** Tables marked with fewer runs than the paper's were run with `--scenarios K`: the paper's 200 "
-        "scenarios per cell x 5 formation sizes x 11 codecs take about 4.5 hours on this 2-core machine (BENCHMARKS.md), "
-        "beyond what one run of this document was given. Means over few runs are noisy where the spread is wide "
-        "(AE, and every codec's max).")
+    if h20:
+        cells: dict[tuple[str, int], list[float]] = {}
+        for r in h20:
+            cells.setdefault((r["codec"], r["agents"]), []).append(r.get("wall_seconds", 0.0))
+        workers = min(2, os.cpu_count() or 1)
+        full_h = sum(np.mean(v) for v in cells.values()) * 200 / workers / 3600
+        runs = min(len(v) for v in cells.values())
+        paras.append(
+            f"**Scale.** These tables were run with `--scenarios` capping each cell ({runs} scenarios per N in table-h20 "
+            f"against the paper's 200). From this run's wall time per run, the paper's scale of table-h20 alone would take "
+            f"about {full_h:.1f} hours on this {os.cpu_count()}-core machine with {workers} workers (BENCHMARKS.md; the "
+            "target was 1 hour). Means over few runs are noisy where the spread is wide (AE, and every codec's max).")
     return paras
 
 
