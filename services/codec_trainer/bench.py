@@ -39,6 +39,7 @@ def plans(batch: int, horizon: int) -> np.ndarray:
 
 def rows(names: list[str], calls: int) -> list[str]:
     """Returns Markdown table rows, one per codec and horizon."""
+    decode_us: dict[tuple[str, int], float] = {}
     out = ["| codec | H | latent | wire bytes (latent) | plan message bytes | encode us (B=1) | decode us (B=1) "
            "| encode us/msg (B=7) | decode us/msg (B=7) |", "|---|---|---|---|---|---|---|---|---|"]
     for name in names:
@@ -47,7 +48,7 @@ def rows(names: list[str], calls: int) -> list[str]:
         except CodecError as err:
             out.append(f"| {name} | - | unavailable: {err} | | | | | | |")
             continue
-        for horizon in (20, 25):
+        for horizon in (20, 25, 30):  # 30: the variable-horizon codecs' second (30-step) decoder graph
             if not codec.supports(horizon):
                 continue
             size = codec.latent_size(horizon)
@@ -60,7 +61,25 @@ def rows(names: list[str], calls: int) -> list[str]:
             dec7 = median_us(lambda c=codec, z=z7, h=horizon: c.decode(z, h), calls) / 7
             out.append(f"| {name} | {horizon} | {size} x {dtype.str} | {size * dtype.itemsize} "
                        f"| {plan_message_size(name, size, dtype)} | {enc1:.1f} | {dec1:.1f} | {enc7:.1f} | {dec7:.1f} |")
-    return out
+            decode_us[(name, horizon)] = dec1
+    return out + targets(decode_us)
+
+
+def targets(decode_us: dict[tuple[str, int], float]) -> list[str]:
+    """Returns a line per LSTM decoder comparing its H = 25 decode with the targets (2x SHRED's, 100 us)."""
+    shred = decode_us.get(("shred", 20))
+    lines = []
+    for name in ("cell-lstm", "lstmp", "lstm-fflh", "lstm-ffl"):
+        us = decode_us.get((name, 25))
+        if us is None or shred is None:
+            continue
+        met = [t for t, ok in (("2x SHRED", us <= 2 * shred), ("100 us", us <= 100)) if ok]
+        lines.append(f"- {name}: {us:.1f} us at H = 25 = {us / shred:.1f}x SHRED's {shred:.1f} us; "
+                     f"target{'s' if len(met) != 1 else ''} met: {', '.join(met) or 'none'}")
+    if lines:
+        lines = ["", "Decode at batch 1 against the targets (how the graphs are built and why the relu-FFL decoders stay "
+                 "above 2x: services/codec_trainer/export.py and docs/CODECS.md):", ""] + lines
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
