@@ -89,7 +89,8 @@ def measured_table_h20(log: Path) -> list[str]:
     per_n = {n: sum(np.mean(v) for (c, m), v in cells.items() if m == n) for n in sorted({m for _, m in cells})}
     codecs = sorted({c for c, _ in cells})
     runs = min(len(v) for v in cells.values())
-    rows = ["", f"Measured: `dmpc reproduce table-h20 --scenarios {runs}` ({len(records)} runs in {os.path.relpath(log, ROOT)}), {len(codecs)} codecs,",
+    where = os.path.relpath(log, ROOT)
+    rows = ["", f"Measured: `dmpc reproduce table-h20 --scenarios {runs}` ({len(records)} runs in {where}), {len(codecs)} codecs,",
             f"{workers} workers on this machine. Mean worker seconds per run, summed over codecs, times the paper's",
             f"{PAPER_SCENARIOS} scenarios, divided by the {workers} workers (ONNX encode/decode included):", "",
             "| N | T_end s | worker seconds per run (mean over codecs) | full-scale minutes |", "|---|---|---|---|"]
