@@ -54,7 +54,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from dmpc.formation import DT_S
-from services.swarm import REPO, Swarm, SwarmOptions, run_steps
+from services.swarm import REPO, Swarm, SwarmOptions, run_steps, terminate
 
 PREFIX = "dmpcx-"
 SUBNET = "10.77.0"
@@ -313,13 +313,7 @@ def run_one(net: Topology, options: SwarmOptions, nice: int = 0) -> dict:
         except subprocess.TimeoutExpired:
             raise RuntimeError(f"swarm did not end within {limit_s:.0f} s; see {options.out}/launcher.log") from None
         finally:
-            if proc.poll() is None:  # timeout or Ctrl-C: let it stop its swarm, then make sure
-                proc.terminate()
-                try:
-                    proc.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(timeout=5)
+            terminate([proc], grace_s=15.0)  # timeout or Ctrl-C: let it stop its swarm, then make sure
     lines = [line for line in stdout.splitlines() if line.startswith("{")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"swarm exited {proc.returncode}; see {options.out}/launcher.log and logs/")

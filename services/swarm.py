@@ -43,6 +43,20 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def terminate(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) -> None:
+    """SIGTERMs the running processes, waits up to grace_s for all of them, then kills what is left."""
+    running = [p for p in procs if p.poll() is None]
+    for proc in running:
+        proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for proc in running:
+        try:
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
 def wait_for_port(port: int, timeout_s: float) -> bool:
     """Returns True once 127.0.0.1:port accepts connections, False after timeout_s."""
     deadline = time.monotonic() + timeout_s
@@ -194,22 +208,10 @@ class Swarm:
     def stop(self) -> None:
         """Stops every process: simulator and metrics first (so the record is written), router last."""
         for name in ("simulator", "metrics"):
-            self._terminate([self.procs[name]] if name in self.procs else [])
-        self._terminate([p for n, p in self.procs.items() if n != "router"])
-        self._terminate([self.procs["router"]] if "router" in self.procs else [])
+            terminate([self.procs[name]] if name in self.procs else [])
+        terminate([p for n, p in self.procs.items() if n != "router"])
+        terminate([self.procs["router"]] if "router" in self.procs else [])
 
-    @staticmethod
-    def _terminate(procs: list[subprocess.Popen]) -> None:
-        running = [p for p in procs if p.poll() is None]
-        for proc in running:
-            proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + STOP_GRACE_S
-        for proc in running:
-            try:
-                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
 
 
 class _ProgressWatcher:

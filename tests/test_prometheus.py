@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from services.swarm import Swarm, SwarmOptions, free_port, wait_for_port
+from services.swarm import Swarm, SwarmOptions, free_port, terminate, wait_for_port
 
 PROMETHEUS = shutil.which("prometheus") or "/usr/bin/prometheus"
 
@@ -71,10 +71,5 @@ def test_prometheus_scrapes_info_received(tmp_path):
         assert len(in_time) == 3 and all(float(r["value"][1]) > 0 for r in in_time)
         assert summary["steps"] == 40
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(timeout=5)
+        terminate([server], grace_s=10.0)
         log.close()
