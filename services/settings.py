@@ -16,6 +16,8 @@ import logging
 import sys
 import types
 import typing
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated, Literal, TypeVar
 
 import zenoh
@@ -139,6 +141,18 @@ def setup_logging(settings: ConnectionSettings, name: str) -> logging.Logger:
     log = logging.getLogger(name)
     log.info("settings %s", settings.model_dump_json())
     return log
+
+
+@contextmanager
+def service_session(settings: ConnectionSettings, name: str) -> Iterator[tuple[zenoh.Session, logging.Logger]]:
+    """Yields (Zenoh session, logger) of one service process, its Prometheus endpoint served if metrics_port is set."""
+    log = setup_logging(settings, name)
+    if settings.metrics_port:
+        from prometheus_client import start_http_server
+
+        start_http_server(settings.metrics_port, addr=settings.metrics_host)
+    with zenoh.open(zenoh_config(settings)) as session:
+        yield session, log
 
 
 def run_cli(model: type[S], main, argv: list[str] | None, prog: str) -> int:

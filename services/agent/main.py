@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from prometheus_client import start_http_server
 
 from dmpc.agent import Agent, SolverConfig
 from dmpc.codec import Codec, CodecError, make_codec
@@ -37,7 +36,7 @@ from schemas.messages import AgentStats, Input, Plan, RunControl, State
 from services.agent import telemetry as tm
 from services.agent.config import AgentConfig
 from services.agent.inbox import Inbox
-from services.settings import run_cli, setup_logging, zenoh_config
+from services.settings import run_cli, service_session
 
 BOX_SLACK = 2.0  # a decoded plan beyond twice the input box is hostile, not a codec error
 MAX_RUN_QUERIES = 100  # states of unknown runs we ask the simulator about (bounded: states can be forged)
@@ -436,10 +435,7 @@ class AgentNode:
 
 def main(config: AgentConfig) -> int:
     """Runs one agent until its runs are done or SIGTERM / Ctrl-C; returns the exit code."""
-    log = setup_logging(config, f"agent-{config.agent_id}")
-    if config.metrics_port:
-        start_http_server(config.metrics_port, addr=config.metrics_host)
-    with zenoh.open(zenoh_config(config)) as session:
+    with service_session(config, f"agent-{config.agent_id}") as (session, log):
         try:
             codec = load_codec(config, session, log)
         except CodecError as err:

@@ -17,13 +17,13 @@ import threading
 import time
 
 import zenoh
-from prometheus_client import Counter, Gauge, start_http_server
+from prometheus_client import Counter, Gauge
 
 from schemas import keys, wire
 from schemas.messages import AgentStats, RunControl, StepRecord
 from services.metrics.config import MetricsConfig
 from services.metrics.record import RunRecord
-from services.settings import run_cli, setup_logging, zenoh_config
+from services.settings import run_cli, service_session
 
 STATS_GRACE_S = 1.0  # after the stop message, wait this long for the agents' last statistics
 
@@ -148,10 +148,7 @@ class MetricsNode:
 
 def main(config: MetricsConfig) -> int:
     """Runs the metrics service; returns the exit code."""
-    log = setup_logging(config, "metrics")
-    if config.metrics_port:
-        start_http_server(config.metrics_port, addr=config.metrics_host)
-    with zenoh.open(zenoh_config(config)) as session:
+    with service_session(config, "metrics") as (session, log):
         node = MetricsNode(config, session, log)
         signal.signal(signal.SIGTERM, lambda *_: node.stopping.set())
         token = session.liveliness().declare_token(keys.alive_key(config.swarm, "metrics", 0))

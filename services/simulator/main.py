@@ -29,7 +29,7 @@ from dmpc.plant import make_plant
 from dmpc.scenarios import test_scenario
 from schemas import keys, wire
 from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
-from services.settings import run_cli, setup_logging, zenoh_config
+from services.settings import run_cli, service_session
 from services.simulator.config import SimulatorConfig
 
 RESEND_S = 2.0
@@ -210,12 +210,7 @@ class SimulatorNode:
 
 def main(config: SimulatorConfig) -> int:
     """Runs the simulator for `runs` scenarios (0: forever); returns the exit code."""
-    log = setup_logging(config, "simulator")
-    if config.metrics_port:
-        from prometheus_client import start_http_server
-
-        start_http_server(config.metrics_port, addr=config.metrics_host)
-    with zenoh.open(zenoh_config(config)) as session:
+    with service_session(config, "simulator") as (session, log):
         node = SimulatorNode(config, session, log)
         signal.signal(signal.SIGTERM, lambda *_: node.stopping.set())
         token = session.liveliness().declare_token(keys.alive_key(config.swarm, "simulator", 0))
