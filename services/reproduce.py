@@ -87,6 +87,11 @@ class Job:
     def key(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
 
+    @classmethod
+    def from_record(cls, record: dict) -> Job:
+        """Returns the job a run record (a line of runs.jsonl) was made for."""
+        return cls(**{k: record[k] for k in cls.__dataclass_fields__})
+
 
 def _codecs(horizon: int) -> list[str]:
     from dmpc.codec import CodecError, codec_names, make_codec
@@ -131,13 +136,10 @@ VARIABLE_H = ("cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh")
 _CODEC_CACHE: dict = {}
 
 
-def run_job(job: Job) -> dict:
-    """Returns the record of one closed-loop run (in a worker process)."""
+def _runtime(job: Job):
+    """Returns (codec, plan bytes, solver settings) of a job; the codec is loaded once per worker process."""
     from dmpc.agent import SolverConfig
-    from dmpc.channel import parse_channel
-    from dmpc.closed_loop import simulate
     from dmpc.codec import make_codec
-    from dmpc.scenarios import test_scenario
     from services.runs import plan_bytes
 
     if job.codec not in _CODEC_CACHE:
@@ -145,11 +147,26 @@ def run_job(job: Job) -> dict:
     codec = _CODEC_CACHE[job.codec]
     size = plan_bytes(codec.name, codec.latent_size(job.horizon), codec.latent_dtype)
     solver = SolverConfig(iterations_per_step=job.iterations, policy=getattr(codec, "default_policy", "sender-exact"))
-    res = simulate(test_scenario(job.agents, job.seed, half_width_m=job.half_width_m), job.horizon, job.duration_s, solver,
-                   codec, parse_channel(job.channel, seed=job.seed), plan_bytes=lambda _: size)
+    return codec, size, solver
+
+
+def _record(job: Job, res, size: int) -> dict:
+    """Returns the runs.jsonl record of a finished run."""
     return {**asdict(job), "final_cost": res.final_cost, "final_y_error": res.final_y_error_m,
             "info_received": float(res.outcomes.in_time.sum() / max(res.outcomes.expected.sum(), 1)),
             "plan_bytes": size, "wall_seconds": res.wall_seconds}
+
+
+def run_job(job: Job) -> dict:
+    """Returns the record of one closed-loop run, one scenario alone (`simulate`)."""
+    from dmpc.channel import parse_channel
+    from dmpc.closed_loop import simulate
+    from dmpc.scenarios import test_scenario
+
+    codec, size, solver = _runtime(job)
+    res = simulate(test_scenario(job.agents, job.seed, half_width_m=job.half_width_m), job.horizon, job.duration_s, solver,
+                   codec, parse_channel(job.channel, seed=job.seed), plan_bytes=lambda _: size)
+    return _record(job, res, size)
 
 
 BATCH_SCENARIOS = 50  # scenarios per batched run: enough to amortise the Python around each native call
@@ -180,45 +197,32 @@ def batches(jobs: list[Job], size: int = BATCH_SCENARIOS) -> list[list[Job]]:
 
 def run_batch(jobs: list[Job]) -> list[dict]:
     """Returns the records of jobs sharing all but the seed, run in lockstep (in a worker process)."""
-    from dmpc.agent import SolverConfig
     from dmpc.batch import simulate_batch
     from dmpc.channel import parse_channel
-    from dmpc.codec import make_codec
     from dmpc.scenarios import test_scenario
-    from services.runs import plan_bytes
 
     first = jobs[0]
     if any(_batch_key(j) != _batch_key(first) for j in jobs):
         raise ValueError("run_batch: the jobs of a batch may differ in the seed only")
-    if first.codec not in _CODEC_CACHE:
-        _CODEC_CACHE[first.codec] = make_codec(first.codec)
-    codec = _CODEC_CACHE[first.codec]
-    size = plan_bytes(codec.name, codec.latent_size(first.horizon), codec.latent_dtype)
-    solver = SolverConfig(iterations_per_step=first.iterations, policy=getattr(codec, "default_policy", "sender-exact"))
+    codec, size, solver = _runtime(first)
     scenarios = [test_scenario(j.agents, j.seed, half_width_m=j.half_width_m) for j in jobs]
     channels = [parse_channel(j.channel, seed=j.seed) for j in jobs]
     results = simulate_batch(scenarios, first.horizon, first.duration_s, solver, codec, channels,
                              plan_bytes=lambda _: size)
-    return [{**asdict(j), "final_cost": res.final_cost, "final_y_error": res.final_y_error_m,
-             "info_received": float(res.outcomes.in_time.sum() / max(res.outcomes.expected.sum(), 1)),
-             "plan_bytes": size, "wall_seconds": res.wall_seconds} for j, res in zip(jobs, results, strict=True)]
+    return [_record(j, res, size) for j, res in zip(jobs, results, strict=True)]
 
 
 def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]:
     """Returns the records of all jobs, running only those not in `log` yet (resumable)."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    done: dict[str, dict] = {}
     text = log.read_text() if log.exists() else ""
-    if text and not text.endswith("\n"):  # a line cut by a crash: end it, so the next record starts a line
-        with open(log, "a") as f:
-            f.write("\n")
-    if text:
-        for line in text.splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:  # a line cut by a crash
-                continue
-            done[Job(**{k: rec[k] for k in Job.__dataclass_fields__}).key] = rec
+    done: dict[str, dict] = {}
+    for line in text.splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by a crash
+            continue
+        done[Job.from_record(rec).key] = rec
     todo = [j for j in jobs if j.key not in done]
     print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go ({workers} workers)",
           file=sys.stderr)
@@ -227,6 +231,8 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     total_cost, done_cost = sum(map(_cost, parts)) or 1.0, 0.0
     finished = 0
     with open(log, "a") as f:
+        if text and not text.endswith("\n"):  # a line cut by a crash: end it, so the next record starts a line
+            f.write("\n")
         if workers > 1 and len(parts) > 1:
             pool = mp.get_context("spawn").Pool(min(workers, len(parts)))
             results = pool.imap_unordered(run_batch, parts)
@@ -234,17 +240,33 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
             pool, results = None, map(run_batch, parts)
         try:
             for recs in results:
-                for rec in recs:
+                batch = [Job.from_record(rec) for rec in recs]
+                for job, rec in zip(batch, recs, strict=True):
                     f.write(json.dumps(rec) + "\n")
-                    done[Job(**{x: rec[x] for x in Job.__dataclass_fields__}).key] = rec
+                    done[job.key] = rec
                 f.flush()
                 finished += len(recs)
-                done_cost += _cost([Job(**{x: r[x] for x in Job.__dataclass_fields__}) for r in recs])
+                done_cost += _cost(batch)
                 progress(finished - 1, len(todo), work=done_cost / total_cost)  # the ETA weighs runs by their cost
         finally:
             if pool is not None:
                 pool.terminate()
     return [done[j.key] for j in jobs]
+
+
+def wall_seconds_per_scenario(records: list[dict]) -> dict[int, float]:
+    """Returns {N: wall seconds one scenario costs over all codecs}: the mean wall_seconds per (codec, N), summed.
+
+    A run's wall_seconds is its batch's wall time divided by the batch size, in a worker sharing the machine with
+    the others, so this times the scenarios per cell, divided by the workers, is an experiment's wall time.
+    """
+    cells: dict[tuple[str, int], list[float]] = {}
+    for r in records:
+        cells.setdefault((r["codec"], r["agents"]), []).append(r.get("wall_seconds", 0.0))
+    out: dict[int, float] = {}
+    for (_, n), secs in sorted(cells.items(), key=lambda kv: kv[0][1]):
+        out[n] = out.get(n, 0.0) + float(np.mean(secs))
+    return out
 
 
 def _paper_cells(paper: tuple) -> list:
@@ -339,20 +361,13 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
     rows = []
     for (c, h, n), vs in sorted(groups.items()):
         rows.append([c, h, n, len(vs), *_stats(vs)])
-    if name == "table-horizons":  # and over all N, like the paper's table
-        per_cell: dict[tuple[str, int], list[float]] = {}
+    if name in ("table-h20", "table-horizons"):  # and over all N, like the paper's tables
+        pooled: dict[tuple[str, int], list[float]] = {}
         for r in records:
-            per_cell.setdefault((r["codec"], r["horizon"]), []).append(r["final_cost"])
-        for (c, h), vs in sorted(per_cell.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-            paper = PAPER_HORIZONS.get((c, h))
+            pooled.setdefault((r["codec"], r["horizon"]), []).append(r["final_cost"])
+        for (c, h), vs in sorted(pooled.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+            paper = PAPER_H20.get(c) if name == "table-h20" else PAPER_HORIZONS.get((c, h))
             rows.append([c, h, "all", len(vs), *_stats(vs), *(_paper_cells(paper) if paper else ("", "", ""))])
-    if name == "table-h20":  # and over all N, like the paper's table
-        per_codec: dict[str, list[float]] = {}
-        for r in records:
-            per_codec.setdefault(r["codec"], []).append(r["final_cost"])
-        for c, vs in sorted(per_codec.items()):
-            paper = PAPER_H20.get(c)
-            rows.append([c, 20, "all", len(vs), *_stats(vs), *(paper or ("", "", ""))])
     header = ["codec", "H", "N", "runs", "mean", "max", "min"]
     if name in ("table-h20", "table-horizons"):
         header += ["paper mean", "paper max", "paper min"]

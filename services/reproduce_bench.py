@@ -16,6 +16,7 @@ import math
 import os
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.formation import DT_S
 from dmpc.scenarios import test_scenario
-from services.reproduce import BATCH_SCENARIOS, ROOT, T_END_S
+from services.reproduce import BATCH_SCENARIOS, ROOT, T_END_S, wall_seconds_per_scenario
 
 PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
 
@@ -72,23 +73,16 @@ def projected_seconds(rate_n2: float, rate_n4: float, lossy_factor: float, worke
 
 
 def measured_table_h20(log: Path) -> list[str]:
-    """Returns rows with the wall time of the table-h20 runs in `log` and their scaling to the paper's 200 scenarios.
-
-    A run's wall_seconds is its batch's wall time divided by the batch size, in a worker sharing the machine
-    with the others, so their sum over runs divided by the workers is the experiment's wall time.
-    """
+    """Returns rows with the wall time of the table-h20 runs in `log` and their scaling to the paper's 200 scenarios."""
     if not log.exists():
         return []
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip().startswith("{")]
-    cells: dict[tuple[str, int], list[float]] = {}
-    for r in records:
-        cells.setdefault((r["codec"], r["agents"]), []).append(r["wall_seconds"])
-    if not cells:
+    if not records:
         return []
+    per_n = wall_seconds_per_scenario(records)
     workers = min(2, os.cpu_count() or 1)
-    per_n = {n: sum(np.mean(v) for (c, m), v in cells.items() if m == n) for n in sorted({m for _, m in cells})}
-    codecs = sorted({c for c, _ in cells})
-    runs = min(len(v) for v in cells.values())
+    codecs = sorted({r["codec"] for r in records})
+    runs = min(Counter((r["codec"], r["agents"]) for r in records).values())
     where = os.path.relpath(log, ROOT)
     rows = ["", f"Measured: `dmpc reproduce table-h20 --scenarios {runs}` ({len(records)} runs in {where}), {len(codecs)} codecs,",
             f"{workers} workers on this machine. Mean worker seconds per run, summed over codecs, times the paper's",

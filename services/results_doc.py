@@ -14,11 +14,22 @@ import os
 import platform
 import shutil
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from services.reproduce import CHANNEL, HORIZONS, PAPER_CHANNEL, PAPER_H20, PAPER_HORIZONS, ROOT, T_END_S, VARIABLE_H
+from services.reproduce import (
+    CHANNEL,
+    HORIZONS,
+    PAPER_CHANNEL,
+    PAPER_H20,
+    PAPER_HORIZONS,
+    ROOT,
+    T_END_S,
+    VARIABLE_H,
+    wall_seconds_per_scenario,
+)
 
 PAPER_SCALE = {"table-h20": "200 scenarios per N", "table-horizons": "the H = 20 test scenarios (N = 2..4) per H",
                "cdf-y": "60 scenarios of N = 2..4", "table-channel": "3 to 5 repetitions per case on Raspberry Pis"}
@@ -157,12 +168,9 @@ def discussion(records: dict[str, list[dict]], models: Path) -> list[str]:
             "the paper; where our numbers differ in size, the model's rate and overhead decide it, not the Pis' CPUs. The "
             "experiment on real processes below (network namespaces, tbf-shaped links) adds CPU time and TCP behaviour.")
     if h20:
-        cells: dict[tuple[str, int], list[float]] = {}
-        for r in h20:
-            cells.setdefault((r["codec"], r["agents"]), []).append(r.get("wall_seconds", 0.0))
         workers = min(2, os.cpu_count() or 1)
-        full_h = sum(np.mean(v) for v in cells.values()) * 200 / workers / 3600
-        runs = min(len(v) for v in cells.values())
+        full_h = sum(wall_seconds_per_scenario(h20).values()) * 200 / workers / 3600
+        runs = min(Counter((r["codec"], r["agents"]) for r in h20).values())
         paras.append(
             f"**Scale.** These tables were run with `--scenarios` capping each cell ({runs} scenarios per N in table-h20 "
             f"against the paper's 200). From this run's wall time per run, the paper's scale of table-h20 alone would take "
