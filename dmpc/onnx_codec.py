@@ -112,7 +112,6 @@ class OnnxCodec:
             self._decoders = [(steps, session(str(self.bundle / f))) for steps, f in files]
         except Exception as err:  # onnxruntime raises its own types for unreadable or invalid graphs
             raise CodecError(f"codec bundle {bundle}: cannot load ONNX ({type(err).__name__}: {err})") from None
-        self._dec = self._decoders[0][1]
         self._check_graphs()
 
     def _check_graphs(self) -> None:
@@ -128,11 +127,6 @@ class OnnxCodec:
         if not ok:
             raise CodecError(f"codec bundle {self.bundle}: ONNX inputs/outputs do not match the manifest")
 
-    def _decoder(self, horizon: int):
-        for steps, dec in self._decoders:
-            if steps >= horizon:
-                return dec
-        raise CodecError(f"{self.name}: horizon {horizon} beyond every decoder")
 
     def supports(self, horizon: int) -> bool:
         return self.horizons[0] <= horizon <= self.horizons[1]
@@ -157,7 +151,7 @@ class OnnxCodec:
         """Returns plans (B, H, 2) in physical units; raises CodecError for a bad latent or horizon."""
         self._check_horizon(horizon)
         z = self._latents32(latents)
-        dec = self._dec if len(self._decoders) == 1 else self._decoder(horizon)
+        dec = next(d for steps, d in self._decoders if steps >= horizon)  # the longest covers horizons[1]
         out = dec.run(None, {"latent": z})[0]
         if self.reverse:
             out = out[:, :horizon][:, ::-1]
