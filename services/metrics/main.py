@@ -48,6 +48,9 @@ class MetricsNode:
         self.run_over = False
         self.stop_msg: RunControl | None = None  # the current run's stop message, once it came
         self.stop_at: float | None = None  # when the grace period for the last statistics ends
+        # The previous run while its grace period lasts (record, stop message, deadline): Zenoh orders messages per
+        # key only, so its last step record can arrive after the next run's start.
+        self.closing: tuple[RunRecord, RunControl, float] | None = None
         self.done = 0  # runs recorded
         swarm = config.swarm
         self.subs = [
@@ -97,9 +100,13 @@ class MetricsNode:
         elif kind == "run":
             msg: RunControl = event[1]
             if msg.command == "start" and (rec is None or rec.start.run_id != msg.run_id):
-                if rec:  # the next run begins: the previous one ends now, with its stop message if it came
+                if rec and self.stop_msg is not None:  # the previous run ended: keep it for its late statistics
+                    self._close_previous()
+                    self.closing = (rec, self.stop_msg, self.stop_at)
+                    self.record, self.stop_msg, self.stop_at = None, None, None
+                elif rec:  # the next run begins without a stop message for this one: it ends now
                     self._close_run()
-                if self.config.runs and self.done >= self.config.runs:
+                if self.config.runs and self.done + (self.closing is not None) >= self.config.runs:
                     return
                 folder = self.config.out if self.config.flat else self.config.out / msg.run_id
                 self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
@@ -113,22 +120,34 @@ class MetricsNode:
             self.last_t = step.t
             SWARM_TIME_STEP.set(step.t)
             SWARM_VALUE_FUNCTION.set(rec.value_of(step))
+        elif kind == "step" and self.closing and event[1].run_id == self.closing[0].start.run_id:
+            self.closing[0].step(event[1])
         elif kind == "stats" and rec:
             rec.agent_stats(event[1])
             expected = sum(s.expected for s in rec.latest.values())
             in_time = sum(s.in_time for s in rec.latest.values())
             SWARM_INFO_RECEIVED.set(in_time / expected if expected else 1.0)
 
-    def _close_run(self) -> dict:
-        """Writes the current run's summary (with its stop message, if one came); returns it."""
-        stop = self.stop_msg
-        summary = self.record.finish(stop)
+    def _finish(self, record: RunRecord, stop: RunControl | None) -> dict:
+        """Writes a run's summary (with its stop message, if one came); returns it."""
+        summary = record.finish(stop)
         SWARM_RUNS.labels(stop.reason if stop else "unfinished").inc()
         self.log.info("run %s recorded: %d steps, info received %.3f", summary["run_id"], summary["steps"],
                       summary["info_received"])
-        self.record, self.stop_msg, self.stop_at = None, None, None
         self.done += 1
         return summary
+
+    def _close_run(self) -> dict:
+        """Writes the current run's summary; returns it."""
+        summary = self._finish(self.record, self.stop_msg)
+        self.record, self.stop_msg, self.stop_at = None, None, None
+        return summary
+
+    def _close_previous(self) -> None:
+        """Writes the previous run's summary, if one is still in its grace period."""
+        if self.closing:
+            self._finish(*self.closing[:2])
+            self.closing = None
 
     def serve(self) -> int:
         """Records runs until `runs` are done or the process is stopped; returns the exit code."""
@@ -137,13 +156,21 @@ class MetricsNode:
                 self._handle(self.events.get(timeout=0.1))
             except queue.Empty:
                 pass
-            if self.stop_at is not None and time.monotonic() >= self.stop_at and self.record:
+            now = time.monotonic()
+            if self.closing and now >= self.closing[2]:
+                self._close_previous()
+            if self.stop_at is not None and now >= self.stop_at and self.record:
                 self._close_run()
             if self.config.runs and self.done >= self.config.runs:
                 return 0
-        if self.record:  # stopped in the middle of a run: keep what we have
-            self._close_run()
+        self.close_all()
         return 0
+
+    def close_all(self) -> None:
+        """Writes the summaries of the runs still open (stopped in the middle of a run: keep what we have)."""
+        self._close_previous()
+        if self.record:
+            self._close_run()
 
 
 def main(config: MetricsConfig) -> int:
@@ -155,8 +182,7 @@ def main(config: MetricsConfig) -> int:
         try:
             return node.serve()
         except KeyboardInterrupt:
-            if node.record:
-                node._close_run()
+            node.close_all()
             return 130
         finally:
             token.undeclare()

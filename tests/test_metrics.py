@@ -1,0 +1,52 @@
+"""The metrics service's run bookkeeping, fed events directly in a chosen order.
+
+    .venv/bin/python -m pytest tests/test_metrics.py -q
+
+Zenoh orders messages per key only: the simulator's last step record (`stats/simulator`) can reach the
+metrics service after the next run's start (`run`). The node runs on a real, isolated Zenoh session
+(peer mode, scouting off, nothing to connect to); the events go straight into its handler.
+"""
+
+import json
+import logging
+
+import numpy as np
+import zenoh
+
+from schemas.messages import RunControl, ScenarioModel, StepRecord
+from services.metrics.config import MetricsConfig
+from services.metrics.main import MetricsNode
+
+
+def _run(run_id: str, command: str) -> RunControl:
+    poses = np.array([[0.0, 1.0, 0.5], [1.5, -2.0, 3.0]])
+    scenario = ScenarioModel(initial=poses, goal=[1.0, 2.0, 0.1], formation=[[-0.5, 0.0], [0.5, 0.0]])
+    return RunControl(run_id=run_id, command=command, mode="sync", scenario=scenario, horizon=20, iterations=3, steps=3,
+                      codec="none", dt_s=0.25, started_s=0.0, steps_done=3 if command == "stop" else 0,
+                      reason="finished" if command == "stop" else "", final_poses=poses if command == "stop" else None)
+
+
+def _step(run_id: str, t: int) -> StepRecord:
+    return StepRecord(run_id=run_id, t=t, time_s=0.25 * t, poses=np.zeros((2, 3)), inputs=np.zeros((2, 2)),
+                      values=[1.0, 1.0], sent_s=0.0)
+
+
+def test_a_late_last_step_still_lands_in_its_own_run(tmp_path):
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    config = MetricsConfig(swarm="metrics-test", out=tmp_path, runs=2, no_multicast_scouting=True, metrics_port=0)
+    with zenoh.open(conf) as session:
+        node = MetricsNode(config, session, logging.getLogger("test"))
+        events = [("run", _run("r-0", "start")), ("step", _step("r-0", 0)), ("step", _step("r-0", 1)),
+                  ("run", _run("r-0", "stop")), ("run", _run("r-1", "start")),
+                  ("step", _step("r-0", 2)),  # r-0's last step, after r-1 began
+                  ("step", _step("r-1", 0)), ("step", _step("r-1", 1)), ("step", _step("r-1", 2)),
+                  ("run", _run("r-1", "stop"))]
+        for event in events:
+            node._handle(event)
+        node.close_all()
+    for run_id in ("r-0", "r-1"):
+        summary = json.loads((tmp_path / run_id / "summary.json").read_text())
+        assert summary["run_id"] == run_id and summary["steps"] == 3 and summary["reason"] == "finished"
+    assert node.done == 2
