@@ -50,7 +50,8 @@ schemas: setup
 swarm: setup
 	$(VENV)/bin/dmpc swarm --agents 4 --mode realtime --duration 60 --out runs/swarm
 
-# The paper's scale takes about 4 hours on 2 cores; `make reproduce SCENARIOS=20` caps every table cell.
+# The paper's scale takes about 7 to 8 hours on 2 cores (table-h20 alone about 4, measured: BENCHMARKS.md);
+# `make reproduce SCENARIOS=20` caps every table cell (about 1.5 hours).
 reproduce: setup
 	$(VENV)/bin/dmpc reproduce all $(if $(SCENARIOS),--scenarios $(SCENARIOS))
 

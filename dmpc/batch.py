@@ -51,6 +51,7 @@ class _Mapped:
         self.fn, self.chunks = fn, chunks
         self._out_shapes = [(fn.size2_out(i), fn.size1_out(i)) for i in range(fn.n_out())]
         self._compiled: dict[int, Compiled] = {}
+        self.seconds, self.columns = 0.0, 0  # in the native calls (with their buffer copies), for benchmarks
 
     def _get(self, size: int) -> Compiled:
         if size not in self._compiled:
@@ -77,9 +78,14 @@ class _Mapped:
                 if take < size:
                     part = np.concatenate([part, np.repeat(part[-1:], size - take, axis=0)])
                 args.append(part.reshape(size * b.shape[1], b.shape[2]).T)
-            for out, res in zip(outs, self._get(size)(*args), strict=True):
+            fn = self._get(size)
+            started = time.perf_counter()
+            results = fn(*args)
+            self.seconds += time.perf_counter() - started
+            for out, res in zip(outs, results, strict=True):
                 out[k : k + take] = res.T.reshape(size, *out.shape[1:])[:take]
             k += take
+        self.columns += k_all
         return outs
 
 
@@ -107,6 +113,19 @@ def _kernels(agents: int, horizon: int, weights: CostWeights, dt: float) -> _Ker
     fargs, full = _full_cost_sx(agents, horizon, weights, dt)
     team = ca.Function(f"value_n{agents}_h{horizon}", fargs, [full])
     return _Kernels(_Mapped(others), _Mapped(dense), _Mapped(value, VALUE_CHUNKS), _Mapped(team, VALUE_CHUNKS))
+
+
+def kernel_seconds(agents: int, horizon: int = 20) -> dict[str, tuple[float, int]]:
+    """Returns {kernel: (seconds, columns)} spent so far in this process's mapped functions for N agents."""
+    kern = _kernels(agents, horizon, CostWeights(), DT_S)
+    return {m.fn.name(): (m.seconds, m.columns) for m in (kern.others, kern.own_derivs, kern.own_value, kern.value)}
+
+
+def kernel_instructions(agents: int, horizon: int = 20) -> dict[str, int]:
+    """Returns {kernel: scalar instructions per column} of the mapped functions for N agents."""
+    kern = _kernels(agents, horizon, CostWeights(), DT_S)
+    return {m.fn.name(): (m.fn if m.fn.is_a("SXFunction") else m.fn.expand()).n_instructions()
+            for m in (kern.others, kern.own_derivs, kern.own_value, kern.value)}
 
 
 def warm_up(agents: int, horizon: int = 20) -> None:

@@ -17,6 +17,7 @@ import json
 import math
 import multiprocessing as mp
 import sys
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -212,21 +213,27 @@ def run_batch(jobs: list[Job]) -> list[dict]:
     return [_record(j, res, size) for j, res in zip(jobs, results, strict=True)]
 
 
+def read_records(log: Path) -> list[dict]:
+    """Returns the records of a JSON-lines file (none if there is no file), without a line cut by a crash."""
+    records = []
+    for line in (log.read_text() if log.exists() else "").splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
 def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]:
     """Returns the records of all jobs, running only those not in `log` yet (resumable)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     text = log.read_text() if log.exists() else ""
-    done: dict[str, dict] = {}
-    for line in text.splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:  # a line cut by a crash
-            continue
-        done[Job.from_record(rec).key] = rec
+    done = {Job.from_record(rec).key: rec for rec in read_records(log)}
     todo = [j for j in jobs if j.key not in done]
     print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go ({workers} workers)",
           file=sys.stderr)
     progress = Progress(label)
+    started = time.time()
     parts = batches(todo, min(BATCH_SCENARIOS, max(1, math.ceil(len(todo) / max(workers, 1)))))
     total_cost, done_cost = sum(map(_cost, parts)) or 1.0, 0.0
     finished = 0
@@ -251,6 +258,11 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
         finally:
             if pool is not None:
                 pool.terminate()
+            if todo:  # how long this invocation took: a resumed experiment's wall time is the sum of its lines
+                with open(log.with_name("sessions.jsonl"), "a") as s:
+                    s.write(json.dumps({"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+                                        "elapsed_s": round(time.time() - started, 3), "runs": finished,
+                                        "runs_total": len(jobs), "workers": workers}) + "\n")
     return [done[j.key] for j in jobs]
 
 
@@ -266,6 +278,23 @@ def wall_seconds_per_scenario(records: list[dict]) -> dict[int, float]:
     out: dict[int, float] = {}
     for (_, n), secs in sorted(cells.items(), key=lambda kv: kv[0][1]):
         out[n] = out.get(n, 0.0) + float(np.mean(secs))
+    return out
+
+
+def paper_scale_minutes(full: list[dict], small: list[dict], workers: int) -> dict[int, tuple[float, float, float]]:
+    """Returns {N: (minutes, ratio, projected minutes)} of a table-h20 run of some codecs at 200 scenarios per N
+    (`full`): its wall time on `workers`, and that times the ratio of worker seconds per run of all codecs to these
+    codecs in a smaller run of every codec (`small`), i.e. the whole table at the paper's scale."""
+    codecs = {r["codec"] for r in full}
+    per_n = wall_seconds_per_scenario(full)
+    every = wall_seconds_per_scenario(small)
+    alike = wall_seconds_per_scenario([r for r in small if r["codec"] in codecs])
+    everyone = len({r["codec"] for r in small}) or len(codecs)
+    out = {}
+    for n, secs in per_n.items():
+        minutes = secs * 200 / workers / 60
+        ratio = every[n] / alike[n] if n in every and n in alike else everyone / len(codecs)
+        out[n] = (minutes, ratio, minutes * ratio)
     return out
 
 

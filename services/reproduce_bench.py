@@ -11,8 +11,6 @@ rates move with the load.
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import sys
 import time
@@ -24,9 +22,9 @@ import numpy as np
 from dmpc.batch import simulate_batch, warm_up
 from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
-from dmpc.formation import DT_S
 from dmpc.scenarios import test_scenario
-from services.reproduce import BATCH_SCENARIOS, ROOT, T_END_S, wall_seconds_per_scenario
+from services.reproduce import ROOT, T_END_S, paper_scale_minutes, read_records, wall_seconds_per_scenario
+from services.results_doc import PAPER_SCALE_COMMAND
 
 PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
 
@@ -56,27 +54,82 @@ def speedup(agents: int, scenarios: int, duration_s: float, repeats: int) -> tup
     return np.median([r[0] for r in rates], axis=0), np.median([r[1] for r in rates], axis=0)
 
 
-def projected_seconds(rate_n2: float, rate_n4: float, lossy_factor: float, workers: int) -> dict[int, float]:
-    """Returns projected wall seconds of table-h20 per N from batched rates at N = 2 and 4.
+def whole_runs(job: tuple[str, int, int]) -> dict:
+    """Returns CPU seconds per scenario of a batched run over the paper's whole T_end, and the part of it spent
+    in each native CasADi kernel (job: codec, N, scenarios; run in a worker process)."""
+    from dmpc.batch import kernel_instructions, kernel_seconds
+    from services.reproduce import Job, _runtime
 
-    Per (scenario, agent) iteration the cost is taken linear in N, fitted through the two rates
-    (a scenario-step is p_bar N of them); codecs other than `none` cost lossy_factor times more.
-    """
-    c2, c4 = 1 / (rate_n2 * 2), 1 / (rate_n4 * 4)  # seconds per scenario-step and agent
-    slope = (c4 - c2) / 2
-    out = {}
-    for n, t_end in T_END_S.items():
-        per_step = n * max(c2 + slope * (n - 2), c2)
-        steps = PAPER_SCENARIOS * math.ceil(round(t_end / DT_S, 9))
-        out[n] = steps * per_step * (1 + (PAPER_CODECS - 1) * lossy_factor) / workers
-    return out
+    codec_name, agents, scenarios = job
+    codec, size, solver = _runtime(Job("table-h20", codec_name, agents, 20, 0, T_END_S[agents]))
+    warm_up(agents, 20)
+    before = kernel_seconds(agents)
+    cpu = time.process_time()
+    simulate_batch([test_scenario(agents, seed) for seed in range(scenarios)], 20, T_END_S[agents], solver, codec,
+                   plan_bytes=lambda _: size)
+    cpu = time.process_time() - cpu
+    after = kernel_seconds(agents)
+    native = {k: (v[0] - before[k][0]) / scenarios for k, v in after.items()}
+    columns = {k: (v[1] - before[k][1]) / scenarios for k, v in after.items()}
+    return {"codec": codec_name, "agents": agents, "cpu_s": cpu / scenarios, "native_s": native, "columns": columns,
+            "instructions": kernel_instructions(agents)}
+
+
+def _codec_spread(small: list[dict]) -> float:
+    """Returns the costliest codec's worker seconds over the cheapest one's, summed over N (1 without records)."""
+    per_codec: dict[str, float] = {}
+    for codec in {r["codec"] for r in small}:
+        per_codec[codec] = sum(wall_seconds_per_scenario([r for r in small if r["codec"] == codec]).values())
+    return max(per_codec.values()) / min(per_codec.values()) if per_codec else 1.0
+
+
+def where_the_time_goes(scenarios: int, workers: int, small: list[dict]) -> list[str]:
+    """Returns rows: per N, CPU seconds per scenario of `none` and `shred` over whole runs, the share of the
+    native kernels, and the full-scale table-h20 projected from them (none once, shred for the other ten codecs)."""
+    import multiprocessing as mp
+
+    jobs = [(c, n, scenarios) for n in sorted(T_END_S, reverse=True) for c in ("none", "shred")]
+    with mp.get_context("spawn").Pool(workers) as pool:
+        got = {(r["codec"], r["agents"]): r for r in pool.imap_unordered(whole_runs, jobs)}
+    rows = ["", f"Where the time goes: batched runs of {scenarios} scenarios over the paper's whole T_end, `none` and",
+            f"`shred`, CPU time per scenario in one process each ({workers} at a time). `native` is the time inside the",
+            "compiled CasADi kernels (dmpc.batch.kernel_seconds: the others' summary, the own-block derivatives",
+            "with the exact Hessian, the line-search values, the convex-step values); the rest is numpy linear",
+            "algebra, onnxruntime and Python. Full scale: the paper's 200 scenarios, `none` once and `shred`'s cost",
+            f"for each of the other {PAPER_CODECS - 1} codecs (in the 20-scenario runs below the costliest codec takes",
+            f"{_codec_spread(small):.2f}x the cheapest), on {workers} workers.", "",
+            "| N | T_end s | codec | CPU s per scenario | native share | derivatives | line search | convex step |",
+            "|---|---|---|---|---|---|---|---|"]
+    total = native_total = 0.0
+    for n in sorted(T_END_S):
+        for c in ("none", "shred"):
+            r = got[(c, n)]
+            nat = r["native_s"]
+            parts = [sum(v for k, v in nat.items() if k.startswith(p)) for p in ("batch_own_derivs", "own_value", "value_")]
+            share = sum(nat.values()) / r["cpu_s"]
+            rows.append(f"| {n} | {T_END_S[n]:.0f} | {c} | {r['cpu_s']:.2f} | {100 * share:.0f} % | "
+                        + " | ".join(f"{100 * x / r['cpu_s']:.0f} %" for x in parts) + " |")
+            weight = 1 if c == "none" else PAPER_CODECS - 1
+            total += weight * r["cpu_s"] * PAPER_SCENARIOS / workers / 60
+            native_total += weight * sum(nat.values()) * PAPER_SCENARIOS / workers / 60
+    rows += ["", f"Projected full-scale table-h20: {total:.0f} minutes on {workers} workers, of which the native kernels "
+             f"alone are {native_total:.0f} minutes (target: 60).", ""]
+    print(rows[-1], file=sys.stderr)
+    big = got[("shred", max(T_END_S))]
+    rows += [f"The kernels themselves, N = {big['agents']}, `shred` (instructions: CasADi's count of scalar operations "
+             "per column; the generated C is compiled with gcc -O1):", "",
+             "| kernel | instructions per column | columns per scenario | us per column | ns per instruction |",
+             "|---|---|---|---|---|"]
+    for name, secs in big["native_s"].items():
+        cols, ins = big["columns"][name], big["instructions"][name]
+        per_col = secs / cols if cols else 0.0
+        rows.append(f"| {name} | {ins} | {cols:.0f} | {1e6 * per_col:.2f} | {1e9 * per_col / ins:.2f} |")
+    return rows
 
 
 def measured_table_h20(log: Path) -> list[str]:
     """Returns rows with the wall time of the table-h20 runs in `log` and their scaling to the paper's 200 scenarios."""
-    if not log.exists():
-        return []
-    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip().startswith("{")]
+    records = read_records(log)
     if not records:
         return []
     per_n = wall_seconds_per_scenario(records)
@@ -97,8 +150,37 @@ def measured_table_h20(log: Path) -> list[str]:
     return rows
 
 
+def measured_paper_scale(folder: Path, small_log: Path) -> list[str]:
+    """Returns rows with the measured wall time of the paper-scale table-h20 run in `folder` (some codecs at 200
+    scenarios per N), and its projection to every codec with the codecs' cost ratios of the runs in small_log."""
+    records, small = read_records(folder / "runs.jsonl"), read_records(small_log)
+    sessions = read_records(folder / "sessions.jsonl")
+    if not records or not sessions:
+        return []
+    codecs = sorted({r["codec"] for r in records})
+    elapsed_min = sum(s["elapsed_s"] for s in sessions) / 60
+    workers = max(s["workers"] for s in sessions)
+    runs = Counter(r["agents"] for r in records)
+    where = folder.relative_to(ROOT) if folder.is_relative_to(ROOT) else folder
+    rows = ["", f"Measured at the paper's scale: `{PAPER_SCALE_COMMAND}`, {len(records)} runs of",
+            f"{', '.join(codecs)} in {where}, {workers} workers: **{elapsed_min:.0f} minutes** elapsed "
+            f"({len(sessions)} invocation(s), sessions.jsonl).",
+            f"Projection to all {PAPER_CODECS} codecs: each N's minutes times the ratio (all codecs / these codecs) of",
+            f"worker seconds per run in {small_log.relative_to(ROOT) if small_log.is_relative_to(ROOT) else small_log}:", "",
+            f"| N | T_end s | runs | worker seconds per run (mean over {', '.join(codecs)}) | minutes | "
+            f"ratio | projected minutes, {PAPER_CODECS} codecs |", "|---|---|---|---|---|---|---|"]
+    per_run = wall_seconds_per_scenario(records)
+    scale = paper_scale_minutes(records, small, workers)
+    for n, (minutes, ratio, projected) in scale.items():
+        rows.append(f"| {n} | {T_END_S[n]:.0f} | {runs[n]} | {per_run[n] / len(codecs):.2f} | {minutes:.0f} | "
+                    f"{ratio:.2f} | {projected:.0f} |")
+    total, projected = (sum(v[i] for v in scale.values()) for i in (0, 2))
+    rows.append(f"| all | | {len(records)} | | {total:.0f} | | {projected:.0f} (target: 60) |")
+    return rows
+
+
 def markdown(quick: bool) -> list[str]:
-    """Returns the BENCHMARKS.md rows: batched vs one at a time, and the projected table-h20 wall time."""
+    """Returns the BENCHMARKS.md rows: batched vs one at a time, where the time goes, and table-h20's wall time."""
     scenarios, window_s, repeats = (4, 10.0, 1) if quick else (12, 40.0, 3)
     rows = ["## Reproduce: batched closed loops", "",
             f"`simulate_batch` (dmpc/batch.py) vs `simulate` one scenario after the other, the same {scenarios}",
@@ -111,25 +193,10 @@ def markdown(quick: bool) -> list[str]:
         fast, slow = speedup(agents, scenarios, window_s, repeats)
         rows.append(f"| {agents} | {fast[0]:.0f} | {slow[0]:.0f} | {fast[0] / slow[0]:.1f}x | {fast[1] / slow[1]:.1f}x |")
         print(rows[-1], file=sys.stderr)
-    # The projection needs whole runs: near the goal an iteration costs about twice what it costs early on.
-    full_s = 20.0 if quick else T_END_S[2]
-    size = scenarios if quick else BATCH_SCENARIOS // 3
-    r2, r4 = batched_rate(2, size, full_s)[1], batched_rate(4, size, full_s)[1]  # CPU time: a core per worker
-    lossy = r4 / batched_rate(4, size, full_s, "f16")[1]
     workers = min(2, os.cpu_count() or 1)
-    per_n = projected_seconds(r2, r4, lossy, workers)
-    total_min = sum(per_n.values()) / 60
-    rows += ["", f"Projection (not a measurement) of `dmpc reproduce table-h20` at full scale ({PAPER_SCENARIOS} scenarios x",
-             f"N = 2..6 x {PAPER_CODECS} codecs, T_end 200/200/200/300/450 s) on {workers} worker processes with a core each,",
-             f"from the CPU time of batched runs of {size} scenarios over the first {full_s:g} s: {r2:.0f} (N = 2) and",
-             f"{r4:.0f} (N = 4) scenario-steps per CPU second with `none`. `f16` (sender-exact, so every agent makes",
-             f"its own convex step) costs {lossy:.2f}x that at N = 4, applied to every codec but `none`; ONNX",
-             "encode/decode time is not included. Cost per agent-iteration is extrapolated linearly in N to N = 3, 5, 6.", "",
-             "| N | projected minutes |", "|---|---|"]
-    rows += [f"| {n} | {s / 60:.0f} |" for n, s in per_n.items()]
-    rows.append(f"| all | {total_min:.0f} (target: 60) |")
-    print(rows[-1], file=sys.stderr)
-    return rows + measured_table_h20(ROOT / "results" / "table-h20" / "runs.jsonl")
+    small = ROOT / "results" / "table-h20" / "runs.jsonl"
+    rows += where_the_time_goes(1 if quick else 16, workers, read_records(small))
+    return rows + measured_table_h20(small) + measured_paper_scale(ROOT / "results" / "paper-scale" / "table-h20", small)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,6 +28,8 @@ from services.reproduce import (
     ROOT,
     T_END_S,
     VARIABLE_H,
+    paper_scale_minutes,
+    read_records,
     wall_seconds_per_scenario,
 )
 
@@ -114,7 +116,7 @@ def findings(records: dict[str, list[dict]]) -> list[str]:
     return out
 
 
-def discussion(records: dict[str, list[dict]], models: Path) -> list[str]:
+def discussion(records: dict[str, list[dict]], models: Path, out_root: Path | None = None) -> list[str]:
     """Returns paragraphs on where and why our numbers differ from the paper's."""
     h20 = records.get("table-h20", [])
     losses = _manifest_losses(models)
@@ -171,11 +173,29 @@ def discussion(records: dict[str, list[dict]], models: Path) -> list[str]:
         workers = min(2, os.cpu_count() or 1)
         full_h = sum(wall_seconds_per_scenario(h20).values()) * 200 / workers / 3600
         runs = min(Counter((r["codec"], r["agents"]) for r in h20).values())
-        paras.append(
-            f"**Scale.** These tables were run with `--scenarios` capping each cell ({runs} scenarios per N in table-h20 "
-            f"against the paper's 200). From this run's wall time per run, the paper's scale of table-h20 alone would take "
-            f"about {full_h:.1f} hours on this {os.cpu_count()}-core machine with {workers} workers (BENCHMARKS.md; the "
-            "target was 1 hour). Means over few runs are noisy where the spread is wide (AE, and every codec's max).")
+        full = read_records(out_root / "paper-scale" / "table-h20" / "runs.jsonl") if out_root else []
+        if full:
+            sessions = read_records(out_root / "paper-scale" / "table-h20" / "sessions.jsonl")
+            elapsed = sum(s["elapsed_s"] for s in sessions) / 60
+            projected = sum(v[2] for v in paper_scale_minutes(full, h20, workers).values()) / 60
+            means = "; ".join(f"{c} {_mean(full, codec=c):.1e} over {sum(r['codec'] == c for r in full)} runs against "
+                              f"{_mean(h20, codec=c):.1e} over {sum(r['codec'] == c for r in h20)}"
+                              for c in sorted({r["codec"] for r in full}))
+            paras.append(
+                f"**Scale.** The tables above cap each cell with `--scenarios` ({runs} scenarios per N in table-h20 "
+                f"against the paper's 200). The paper's scale was run for {', '.join(sorted({r['codec'] for r in full}))} "
+                f"(the section above): {len(full)} runs in {elapsed:.0f} minutes on {workers} workers, which puts the "
+                f"whole table-h20 at about {projected:.1f} hours on this {os.cpu_count()}-core machine (BENCHMARKS.md; the "
+                "target was 1 hour, and BENCHMARKS.md shows that the compiled CasADi kernels alone take longer than "
+                f"that). Pooled means at 200 against 20 scenarios per N: {means}. Means over few runs are noisy where "
+                "the spread is wide (AE, and every codec's max).")
+        else:
+            paras.append(
+                f"**Scale.** These tables were run with `--scenarios` capping each cell ({runs} scenarios per N in "
+                f"table-h20 against the paper's 200). From this run's wall time per run, the paper's scale of table-h20 "
+                f"alone would take about {full_h:.1f} hours on this {os.cpu_count()}-core machine with {workers} workers "
+                "(BENCHMARKS.md; the target was 1 hour). Means over few runs are noisy where the spread is wide (AE, and "
+                "every codec's max).")
     return paras
 
 
@@ -202,6 +222,25 @@ def _netns(out_root: Path) -> str:
     return lead + (text.split("\n", 1)[1] if text.startswith("# ") else text)
 
 
+PAPER_SCALE_COMMAND = "dmpc reproduce table-h20 --codecs none shred --out results/paper-scale"
+
+
+def _paper_scale(out_root: Path) -> str:
+    """Returns the table of the separate paper-scale run of table-h20 (PAPER_SCALE_COMMAND), if there is one."""
+    folder = out_root / "paper-scale" / "table-h20"
+    table, log = folder / "table-h20.md", folder / "runs.jsonl"
+    if not table.exists() or not log.exists():
+        return ""
+    runs = read_records(log)
+    cells = {(r["codec"], r["agents"]) for r in runs}
+    hours = sum(r.get("wall_seconds", 0.0) for r in runs) / 3600
+    text = table.read_text()
+    return (f"Run separately, at the paper's 200 scenarios per N for the codecs of its headline comparison: "
+            f"`{PAPER_SCALE_COMMAND}` ({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours; "
+            "BENCHMARKS.md has its wall time).\n\n" + (text.split("\n", 1)[1].strip() if text.startswith("#") else text)
+            + "\n")
+
+
 def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: Path, docs: Path,
           models: Path = ROOT / "models") -> str:
     """Returns the text written to docs: findings, every experiment's table and figure, netns, discussion."""
@@ -220,6 +259,8 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
         if name == "table-h20":
             lines += [f"T_end per N: {', '.join(f'{n}: {t:.0f} s' for n, t in T_END_S.items())}; H = 20, p_bar = 3; "
                       "mean/max/min over the runs of each cell; the `all` rows pool N as the paper's table does.", ""]
+            if _paper_scale(out_root):
+                lines += ["## Table-h20 at the paper's scale: no reduction and SHRED", "", _paper_scale(out_root), ""]
         if name == "table-horizons":
             lines += [f"H in {HORIZONS}; the paper's numbers beside ours (`<1e-16` as the paper prints it).", ""]
         if name == "cdf-y":
@@ -228,7 +269,7 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
                       "reach 1 mm.", ""]
     if "table-channel" in sections:
         lines += ["## The channel experiment on real processes (network namespaces, veth, tc tbf)", "", _netns(out_root), ""]
-    lines += ["## Where and why we differ", ""] + [p + "\n" for p in discussion(records, models)]
+    lines += ["## Where and why we differ", ""] + [p + "\n" for p in discussion(records, models, out_root)]
     text = "\n".join(lines)
     docs.parent.mkdir(parents=True, exist_ok=True)
     docs.write_text(text)

@@ -66,6 +66,10 @@ def test_a_rerun_continues_where_the_last_one_stopped(tmp_path, capsys):
     again = run_jobs(jobs, log, 1, "test")
     assert [r["final_cost"] for r in again] == [r["final_cost"] for r in both]
     assert "0 to go" in capsys.readouterr().err
+    # One line per invocation that ran something: the experiment's wall time is their sum.
+    sessions = [json.loads(line) for line in (tmp_path / "sessions.jsonl").read_text().splitlines()]
+    assert [s["runs"] for s in sessions] == [1, 1] and all(s["elapsed_s"] > 0 for s in sessions)
+    assert [s["runs_total"] for s in sessions] == [1, 2]
 
 
 def test_batched_jobs_equal_one_job_at_a_time():
@@ -133,3 +137,22 @@ def test_results_document_has_every_section_and_its_figure(tmp_path):
     assert "![table-h20](figures/results/table-h20.png)" in text
     assert (docs.parent / "figures" / "results" / "table-h20.png").exists()
     assert "| shred | 20 | all | 2 |" in text
+
+
+def test_results_document_includes_the_paper_scale_run_only_when_there_is_one(tmp_path):
+    from services.results_doc import write
+
+    out_root, docs = tmp_path / "results", tmp_path / "docs" / "RESULTS.md"
+    recs = _h20_records(1e-8)
+    sections = {"table-h20": (recs, report("table-h20", recs, out_root / "table-h20"))}
+    assert "paper's scale: no reduction" not in write(sections, "dmpc reproduce all", out_root, docs, models=tmp_path)
+    full = out_root / "paper-scale" / "table-h20"
+    report("table-h20", recs, full)
+    with open(full / "runs.jsonl", "w") as f:
+        for r in recs:
+            f.write(json.dumps({**r, "wall_seconds": 3600.0}) + "\n")
+    text = write(sections, "dmpc reproduce all", out_root, docs, models=tmp_path)
+    assert "## Table-h20 at the paper's scale: no reduction and SHRED" in text
+    cells = len({(r["codec"], r["agents"]) for r in recs})
+    assert f"({len(recs)} runs in {cells} cells, {len(recs):.1f} worker-hours;" in text
+    assert text.count("| shred | 20 | all | 2 |") == 2  # the main table and the paper-scale one
