@@ -114,7 +114,7 @@ def where_the_time_goes(scenarios: int, workers: int, small: list[dict]) -> list
             native_total += weight * sum(nat.values()) * PAPER_SCENARIOS / workers / 60
     rows += ["", f"Projected full-scale table-h20: {total:.0f} minutes on {workers} workers, of which the native kernels "
              f"alone are {native_total:.0f} minutes (target: 60).", ""]
-    print(rows[-1], file=sys.stderr)
+    print(rows[-2], file=sys.stderr)
     big = got[("shred", max(T_END_S))]
     rows += [f"The kernels themselves, N = {big['agents']}, `shred` (instructions: CasADi's count of scalar operations "
              "per column; the generated C is compiled with gcc -O1):", "",

@@ -222,7 +222,10 @@ def _netns(out_root: Path) -> str:
     return lead + (text.split("\n", 1)[1] if text.startswith("# ") else text)
 
 
-PAPER_SCALE_COMMAND = "dmpc reproduce table-h20 --codecs none shred --out results/paper-scale"
+# The paper's headline comparison at its scale: no reduction, SHRED and a variable-horizon codec (the best one at
+# H = 20 in the 20-scenario table when this was chosen).
+PAPER_SCALE_CODECS = ("none", "shred", "cell-lstm")
+PAPER_SCALE_COMMAND = f"dmpc reproduce table-h20 --codecs {' '.join(PAPER_SCALE_CODECS)} --out results/paper-scale"
 
 
 def _paper_scale(out_root: Path) -> str:
@@ -235,7 +238,8 @@ def _paper_scale(out_root: Path) -> str:
     cells = {(r["codec"], r["agents"]) for r in runs}
     hours = sum(r.get("wall_seconds", 0.0) for r in runs) / 3600
     text = table.read_text()
-    return (f"Run separately, at the paper's 200 scenarios per N for the codecs of its headline comparison: "
+    return (f"Run separately, at the paper's 200 scenarios per N, for the codecs of the paper's headline comparison (no "
+            "reduction, SHRED, and Cell LSTM for the variable-horizon codecs): "
             f"`{PAPER_SCALE_COMMAND}` ({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours; "
             "BENCHMARKS.md has its wall time).\n\n" + (text.split("\n", 1)[1].strip() if text.startswith("#") else text)
             + "\n")
@@ -260,7 +264,7 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
             lines += [f"T_end per N: {', '.join(f'{n}: {t:.0f} s' for n, t in T_END_S.items())}; H = 20, p_bar = 3; "
                       "mean/max/min over the runs of each cell; the `all` rows pool N as the paper's table does.", ""]
             if _paper_scale(out_root):
-                lines += ["## Table-h20 at the paper's scale: no reduction and SHRED", "", _paper_scale(out_root), ""]
+                lines += ["## Table-h20 at the paper's scale", "", _paper_scale(out_root), ""]
         if name == "table-horizons":
             lines += [f"H in {HORIZONS}; the paper's numbers beside ours (`<1e-16` as the paper prints it).", ""]
         if name == "cdf-y":

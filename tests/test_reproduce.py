@@ -145,14 +145,14 @@ def test_results_document_includes_the_paper_scale_run_only_when_there_is_one(tm
     out_root, docs = tmp_path / "results", tmp_path / "docs" / "RESULTS.md"
     recs = _h20_records(1e-8)
     sections = {"table-h20": (recs, report("table-h20", recs, out_root / "table-h20"))}
-    assert "paper's scale: no reduction" not in write(sections, "dmpc reproduce all", out_root, docs, models=tmp_path)
+    assert "## Table-h20 at the paper's scale" not in write(sections, "dmpc reproduce all", out_root, docs, models=tmp_path)
     full = out_root / "paper-scale" / "table-h20"
     report("table-h20", recs, full)
     with open(full / "runs.jsonl", "w") as f:
         for r in recs:
             f.write(json.dumps({**r, "wall_seconds": 3600.0}) + "\n")
     text = write(sections, "dmpc reproduce all", out_root, docs, models=tmp_path)
-    assert "## Table-h20 at the paper's scale: no reduction and SHRED" in text
+    assert "## Table-h20 at the paper's scale" in text
     cells = len({(r["codec"], r["agents"]) for r in recs})
     assert f"({len(recs)} runs in {cells} cells, {len(recs):.1f} worker-hours;" in text
     assert text.count("| shred | 20 | all | 2 |") == 2  # the main table and the paper-scale one
