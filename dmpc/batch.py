@@ -96,6 +96,9 @@ class _Kernels:
     own_value: _Mapped  # same inputs -> J
     value: _Mapped  # (z (3, N), U (2H, N), goal, form (2, N)) -> J
 
+    def all(self) -> tuple[_Mapped, ...]:
+        return self.others, self.own_derivs, self.own_value, self.value
+
 
 @cache
 def _kernels(agents: int, horizon: int, weights: CostWeights, dt: float) -> _Kernels:
@@ -118,20 +121,20 @@ def _kernels(agents: int, horizon: int, weights: CostWeights, dt: float) -> _Ker
 def kernel_seconds(agents: int, horizon: int = 20) -> dict[str, tuple[float, int]]:
     """Returns {kernel: (seconds, columns)} spent so far in this process's mapped functions for N agents."""
     kern = _kernels(agents, horizon, CostWeights(), DT_S)
-    return {m.fn.name(): (m.seconds, m.columns) for m in (kern.others, kern.own_derivs, kern.own_value, kern.value)}
+    return {m.fn.name(): (m.seconds, m.columns) for m in kern.all()}
 
 
 def kernel_instructions(agents: int, horizon: int = 20) -> dict[str, int]:
     """Returns {kernel: scalar instructions per column} of the mapped functions for N agents."""
     kern = _kernels(agents, horizon, CostWeights(), DT_S)
     return {m.fn.name(): (m.fn if m.fn.is_a("SXFunction") else m.fn.expand()).n_instructions()
-            for m in (kern.others, kern.own_derivs, kern.own_value, kern.value)}
+            for m in kern.all()}
 
 
 def warm_up(agents: int, horizon: int = 20) -> None:
     """Compiles (first time) and loads every mapped function for N agents, so timings exclude it."""
     kern = _kernels(agents, horizon, CostWeights(), DT_S)
-    for mapped in (kern.others, kern.own_derivs, kern.own_value, kern.value):
+    for mapped in kern.all():
         for size in mapped.chunks:
             mapped._get(size)
 

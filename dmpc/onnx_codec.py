@@ -127,7 +127,6 @@ class OnnxCodec:
         if not ok:
             raise CodecError(f"codec bundle {self.bundle}: ONNX inputs/outputs do not match the manifest")
 
-
     def supports(self, horizon: int) -> bool:
         return self.horizons[0] <= horizon <= self.horizons[1]
 

@@ -281,18 +281,22 @@ def wall_seconds_per_scenario(records: list[dict]) -> dict[int, float]:
     return out
 
 
+def full_scale_minutes(records: list[dict], workers: int) -> dict[int, float]:
+    """Returns {N: minutes} the runs' codecs take at the paper's 200 scenarios per N on `workers`, from their
+    wall time per run."""
+    return {n: secs * 200 / workers / 60 for n, secs in wall_seconds_per_scenario(records).items()}
+
+
 def paper_scale_minutes(full: list[dict], small: list[dict], workers: int) -> dict[int, tuple[float, float, float]]:
     """Returns {N: (minutes, ratio, projected minutes)} of a table-h20 run of some codecs at 200 scenarios per N
     (`full`): its wall time on `workers`, and that times the ratio of worker seconds per run of all codecs to these
     codecs in a smaller run of every codec (`small`), i.e. the whole table at the paper's scale."""
     codecs = {r["codec"] for r in full}
-    per_n = wall_seconds_per_scenario(full)
     every = wall_seconds_per_scenario(small)
     alike = wall_seconds_per_scenario([r for r in small if r["codec"] in codecs])
     everyone = len({r["codec"] for r in small}) or len(codecs)
     out = {}
-    for n, secs in per_n.items():
-        minutes = secs * 200 / workers / 60
+    for n, minutes in full_scale_minutes(full, workers).items():
         ratio = every[n] / alike[n] if n in every and n in alike else everyone / len(codecs)
         out[n] = (minutes, ratio, minutes * ratio)
     return out

@@ -23,7 +23,14 @@ from dmpc.batch import simulate_batch, warm_up
 from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.scenarios import test_scenario
-from services.reproduce import ROOT, T_END_S, paper_scale_minutes, read_records, wall_seconds_per_scenario
+from services.reproduce import (
+    ROOT,
+    T_END_S,
+    full_scale_minutes,
+    paper_scale_minutes,
+    read_records,
+    wall_seconds_per_scenario,
+)
 from services.results_doc import PAPER_SCALE_COMMAND
 
 PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
@@ -134,6 +141,7 @@ def measured_table_h20(log: Path) -> list[str]:
         return []
     per_n = wall_seconds_per_scenario(records)
     workers = min(2, os.cpu_count() or 1)
+    minutes = full_scale_minutes(records, workers)
     codecs = sorted({r["codec"] for r in records})
     runs = min(Counter((r["codec"], r["agents"]) for r in records).values())
     where = os.path.relpath(log, ROOT)
@@ -141,12 +149,9 @@ def measured_table_h20(log: Path) -> list[str]:
             f"{workers} workers on this machine. Mean worker seconds per run, summed over codecs, times the paper's",
             f"{PAPER_SCENARIOS} scenarios, divided by the {workers} workers (ONNX encode/decode included):", "",
             "| N | T_end s | worker seconds per run (mean over codecs) | full-scale minutes |", "|---|---|---|---|"]
-    total = 0.0
     for n, secs in per_n.items():
-        minutes = secs * PAPER_SCENARIOS / workers / 60
-        total += minutes
-        rows.append(f"| {n} | {T_END_S[n]:.0f} | {secs / len(codecs):.2f} | {minutes:.0f} |")
-    rows.append(f"| all | | | {total:.0f} (target: 60) |")
+        rows.append(f"| {n} | {T_END_S[n]:.0f} | {secs / len(codecs):.2f} | {minutes[n]:.0f} |")
+    rows.append(f"| all | | | {sum(minutes.values()):.0f} (target: 60) |")
     return rows
 
 
@@ -161,12 +166,12 @@ def measured_paper_scale(folder: Path, small_log: Path) -> list[str]:
     elapsed_min = sum(s["elapsed_s"] for s in sessions) / 60
     workers = max(s["workers"] for s in sessions)
     runs = Counter(r["agents"] for r in records)
-    where = folder.relative_to(ROOT) if folder.is_relative_to(ROOT) else folder
+    where = os.path.relpath(folder, ROOT)
     rows = ["", f"Measured at the paper's scale: `{PAPER_SCALE_COMMAND}`, {len(records)} runs of",
             f"{', '.join(codecs)} in {where}, {workers} workers: **{elapsed_min:.0f} minutes** elapsed "
             f"({len(sessions)} invocation(s), sessions.jsonl).",
             f"Projection to all {PAPER_CODECS} codecs: each N's minutes times the ratio (all codecs / these codecs) of",
-            f"worker seconds per run in {small_log.relative_to(ROOT) if small_log.is_relative_to(ROOT) else small_log}:", "",
+            f"worker seconds per run in {os.path.relpath(small_log, ROOT)}:", "",
             f"| N | T_end s | runs | worker seconds per run (mean over {', '.join(codecs)}) | minutes | "
             f"ratio | projected minutes, {PAPER_CODECS} codecs |", "|---|---|---|---|---|---|---|"]
     per_run = wall_seconds_per_scenario(records)

@@ -28,9 +28,9 @@ from services.reproduce import (
     ROOT,
     T_END_S,
     VARIABLE_H,
+    full_scale_minutes,
     paper_scale_minutes,
     read_records,
-    wall_seconds_per_scenario,
 )
 
 PAPER_SCALE = {"table-h20": "200 scenarios per N", "table-horizons": "the H = 20 test scenarios (N = 2..4) per H",
@@ -171,7 +171,7 @@ def discussion(records: dict[str, list[dict]], models: Path, out_root: Path | No
             "experiment on real processes below (network namespaces, tbf-shaped links) adds CPU time and TCP behaviour.")
     if h20:
         workers = min(2, os.cpu_count() or 1)
-        full_h = sum(wall_seconds_per_scenario(h20).values()) * 200 / workers / 3600
+        full_h = sum(full_scale_minutes(h20, workers).values()) / 60
         runs = min(Counter((r["codec"], r["agents"]) for r in h20).values())
         full = read_records(out_root / "paper-scale" / "table-h20" / "runs.jsonl") if out_root else []
         if full:
