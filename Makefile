@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images reproduce system-deps clean
+.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images e2e reproduce system-deps clean
 
 setup: $(STAMP)
 
@@ -55,8 +55,16 @@ swarm: setup
 reproduce: setup
 	$(VENV)/bin/dmpc reproduce all $(if $(SCENARIOS),--scenarios $(SCENARIOS))
 
+# The runtime image for amd64 and arm64 and the offline Prometheus, built with or without a registry
+# (Docker engine, debootstrap and qemu-user installed and started if missing; root). Prints the sizes.
 images:
-	docker buildx build --platform linux/amd64,linux/arm64 --target runtime -t dmpc-agent:latest .
+	deploy/images.sh $(if $(ARCH),--arch $(ARCH))
+
+# The deployment run for real (about 15 min the first time, 5 with cached images): images, `docker compose
+# up` of 4 agents with SHRED, checks from outside, the alert of a stopped agent, an emulated arm64 agent.
+# Last stdout line: one JSON object. Not part of `make test` (needs root and a Docker engine).
+e2e: setup
+	$(PY) -m services.e2e
 
 clean:
 	rm -rf build runs .pytest_cache

@@ -1,26 +1,37 @@
-# A local DMPC swarm: Zenoh router, codec server, metrics, 4 agents, the plant simulator,
+# A local DMPC swarm: Zenoh router, codec server, metrics, N agents, the plant simulator,
 # Prometheus and Grafana, each its own container.
 #
 #   cp .env.example .env          # then set DMPC_SWARM and GRAFANA_ADMIN_PASSWORD (required)
 #   docker compose up --build     # Grafana: http://localhost:3000 (dashboard "DMPC swarm")
-#   docker compose up --build --exit-code-from simulator   # one run, then stop everything
 #   docker compose cp metrics:/var/lib/dmpc/runs ./runs     # the run records
 #
-# Optional variables (defaults in brackets): DMPC_CODEC [none], DMPC_TIMING [realtime],
-# DMPC_ITERATIONS [3], DMPC_DURATION_S [60], DMPC_SEED [0], DMPC_RUNS [1; 0 = run again forever],
-# DMPC_IMAGE [dmpc-agent:local].
+# Without an image registry (robot labs offline, air-gapped sites): `make images`, then
+#   docker compose -f compose.yaml -f deploy/offline/compose.yaml up
+# (deploy/offline/compose.yaml replaces only the three third-party images).
 #
-# More agents: copy an agent block with the next id (agent-4 ... `--agent-id`, "4"), and set the
-# formation size below (x-formation) to the new count. Every agent carries the network alias
-# `agents`, which Prometheus resolves to all of them, so its configuration does not change.
+# Profiles: the router side (router, codec-server, metrics, prometheus, grafana) always runs; the
+# local agents and the simulator are the profile `local`, which .env.example turns on
+# (COMPOSE_PROFILES=local). For a Raspberry Pi fleet leave it off and start the simulator when the
+# Pis are up: `docker compose run --rm simulator` (deploy/pi/README.md).
 #
-# Checked by tests/test_deploy.py (docker compose config, health checks, every dmpc command
-# parsed by the service's own settings class).
+# Optional variables (defaults in brackets): DMPC_AGENTS [4], DMPC_CODEC [none], DMPC_TIMING
+# [realtime], DMPC_ITERATIONS [3], DMPC_DURATION_S [60], DMPC_SEED [0], DMPC_RUNS [1; 0 = run again
+# forever], DMPC_START_TIMEOUT_S [120], DMPC_IMAGE [dmpc-agent:local].
+#
+# More agents: one more agent block below (agent-4 with "--agent-id", "4") and DMPC_AGENTS=5 in .env.
+# Every agent carries the network alias `agents`, which Prometheus resolves to all of them.
+#
+# Tested by running it: `make e2e` (deploy/offline/e2e.py) builds the images, runs a swarm, and reads
+# the run record, Prometheus and every dashboard query from outside the containers.
 
 name: dmpc
 
-# The formation size N, shared by the simulator and every agent.
-x-formation: &agents "4"
+# Container logs are capped (SD cards, long-running labs): 3 files of 10 MB per container.
+x-logging: &logging
+  driver: json-file
+  options:
+    max-size: "10m"
+    max-file: "3"
 
 # What every dmpc container shares: the image, Zenoh client settings and the health check. The
 # DMPC_* variables are the services' settings (pydantic-settings, prefix DMPC_).
@@ -29,8 +40,9 @@ x-dmpc: &dmpc
   build:
     context: .
     target: runtime
-  restart: "no"
-  environment:
+  restart: unless-stopped
+  logging: *logging
+  environment: &dmpc-env
     DMPC_SWARM: ${DMPC_SWARM:?set DMPC_SWARM, the swarm name (see .env.example)}
     DMPC_MODE: client
     DMPC_CONNECT: tcp/router:7447
@@ -38,17 +50,21 @@ x-dmpc: &dmpc
     DMPC_METRICS_PORT: "9100"
     DMPC_LOG_LEVEL: info
   healthcheck:
-    # The service is up when its Prometheus endpoint answers (python: the slim image has no curl).
-    test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9100/metrics', timeout=2)"]
+    test: ["CMD", "dmpc", "health", "metrics"]
     interval: 5s
     timeout: 3s
     retries: 5
     start_period: 60s
     start_interval: 1s
 
-# One agent; each agent service adds only its command (its id).
+# One agent; each agent service adds only its id. N and the codec come from the environment.
 x-agent: &agent
   <<: *dmpc
+  profiles: [local]
+  environment:
+    <<: *dmpc-env
+    DMPC_AGENTS: ${DMPC_AGENTS:-4}
+    DMPC_CODEC: ${DMPC_CODEC:-none}
   depends_on:
     router:
       condition: service_healthy
@@ -57,14 +73,14 @@ x-agent: &agent
   networks:
     default:
       aliases: [agents]
-  volumes:
-    - casadi-cache:/var/cache/dmpc
 
 services:
   router:
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     init: true
+    restart: unless-stopped
+    logging: *logging
     volumes:
       - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
@@ -85,24 +101,11 @@ services:
       router:
         condition: service_healthy
     healthcheck:
-      # The codec server has no Prometheus endpoint: healthy once its liveliness token is visible
-      # through the router, i.e. the agents can reach its queryable.
-      test:
-        - CMD
-        - python
-        - -c
-        - |
-          import json, os, zenoh
-          conf = zenoh.Config()
-          conf.insert_json5("mode", '"client"')
-          conf.insert_json5("connect/endpoints", json.dumps(os.environ["DMPC_CONNECT"].split(",")))
-          conf.insert_json5("scouting/multicast/enabled", "false")
-          with zenoh.open(conf) as session:
-              replies = session.liveliness().get("dmpc/" + os.environ["DMPC_SWARM"] + "/alive/codec-server/*", timeout=3)
-              alive = any(reply.ok is not None for reply in replies)
-          raise SystemExit(0 if alive else 1)
+      # No Prometheus endpoint: healthy once its liveliness token is visible through the router, i.e.
+      # the agents can reach its queryable.
+      test: ["CMD", "dmpc", "health", "zenoh", "--alive", "codec-server"]
       interval: 10s
-      timeout: 5s
+      timeout: 8s
       retries: 5
       start_period: 30s
       start_interval: 1s
@@ -118,24 +121,28 @@ services:
 
   agent-0:
     <<: *agent
-    command: ["dmpc", "agent", "--agent-id", "0", "--agents", *agents, "--codec", "${DMPC_CODEC:-none}"]
+    command: ["dmpc", "agent", "--agent-id", "0"]
   agent-1:
     <<: *agent
-    command: ["dmpc", "agent", "--agent-id", "1", "--agents", *agents, "--codec", "${DMPC_CODEC:-none}"]
+    command: ["dmpc", "agent", "--agent-id", "1"]
   agent-2:
     <<: *agent
-    command: ["dmpc", "agent", "--agent-id", "2", "--agents", *agents, "--codec", "${DMPC_CODEC:-none}"]
+    command: ["dmpc", "agent", "--agent-id", "2"]
   agent-3:
     <<: *agent
-    command: ["dmpc", "agent", "--agent-id", "3", "--agents", *agents, "--codec", "${DMPC_CODEC:-none}"]
+    command: ["dmpc", "agent", "--agent-id", "3"]
 
+  # The plant and the run: waits (up to DMPC_START_TIMEOUT_S) until all N agents are alive on the
+  # router, wherever they run, so it depends on no agent container. One-shot: no restart.
   simulator:
     <<: *dmpc
+    profiles: [local]
+    restart: "no"
     command:
       - dmpc
       - simulator
       - --agents
-      - *agents
+      - ${DMPC_AGENTS:-4}
       - --codec
       - ${DMPC_CODEC:-none}
       - --timing
@@ -148,27 +155,24 @@ services:
       - ${DMPC_SEED:-0}
       - --runs
       - ${DMPC_RUNS:-1}
+      - --start-timeout-s
+      - ${DMPC_START_TIMEOUT_S:-120}
       - --wait-for-metrics
     depends_on:
       metrics:
         condition: service_healthy
-      agent-0:
-        condition: service_healthy
-      agent-1:
-        condition: service_healthy
-      agent-2:
-        condition: service_healthy
-      agent-3:
-        condition: service_healthy
 
   prometheus:
     image: prom/prometheus:v3.5.0
+    restart: unless-stopped
+    logging: *logging
     command:
       - --config.file=/etc/prometheus/prometheus.yml
       - --storage.tsdb.path=/prometheus
       - --storage.tsdb.retention.time=7d
     volumes:
       - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./deploy/prometheus/alerts.yml:/etc/prometheus/alerts.yml:ro
       - ./deploy/prometheus/targets:/etc/prometheus/targets:ro
       - prometheus-data:/prometheus
     ports:
@@ -186,6 +190,8 @@ services:
 
   grafana:
     image: grafana/grafana:12.1.0
+    restart: unless-stopped
+    logging: *logging
     environment:
       GF_SECURITY_ADMIN_USER: admin
       GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD (see .env.example)}
@@ -210,7 +216,6 @@ services:
       start_interval: 1s
 
 volumes:
-  casadi-cache:
   runs:
   prometheus-data:
   grafana-data:

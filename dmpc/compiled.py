@@ -4,16 +4,27 @@ CasADi's virtual machine evaluates the own-block Hessian (H = 25) in about 200 u
 from Python costs 10-30 us per argument in conversions alone. The same function generated as C,
 compiled with gcc -O1 and called through its C API on fixed numpy buffers costs about 90 us in
 all (measured here; BENCHMARKS.md has the current numbers). Code generation is deterministic, so
-the shared object is cached under the hash of its C source in $DMPC_CACHE_DIR (default
-~/.cache/dmpc). This is a build cache, the one place the core touches files. DMPC_JIT=0, or no C
-compiler, falls back to CasADi's virtual machine behind the same interface.
+the shared object is cached in $DMPC_CACHE_DIR (default ~/.cache/dmpc) as
+
+    <function>_<hash of C source, CasADi version, flags>.<machine>.<hash of `cc --version`>.so
+
+The machine and the compiler are in the name because one cache volume can be shared by hosts of
+different architectures (a mixed amd64/arm64 swarm) and compilers. Without a C compiler a kernel
+compiled for this machine by any compiler is loaded (the runtime image ships them precompiled for
+its default sizes and has no gcc); with none, or with DMPC_JIT=0, CasADi's virtual machine runs
+behind the same interface. Writes are atomic (a temporary file renamed into place), so concurrent
+builders never load a half-written object. This is a build cache, the one place the core touches
+files.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
+import logging
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -30,23 +41,47 @@ def cache_dir() -> Path:
     return Path(os.environ.get("DMPC_CACHE_DIR", Path.home() / ".cache" / "dmpc")) / "casadi"
 
 
+_FLAGS = ("-O1", "-fPIC", "-shared")
+_log = logging.getLogger(__name__)
+
+
 def jit_enabled() -> bool:
-    return os.environ.get("DMPC_JIT", "1") != "0" and shutil.which(os.environ.get("CC", "gcc")) is not None
+    """Returns False when DMPC_JIT=0: every function then runs in CasADi's virtual machine."""
+    return os.environ.get("DMPC_JIT", "1") != "0"
 
 
-def _build(fn: ca.Function) -> Path:
+@functools.cache
+def _compiler_id(cc: str) -> str | None:
+    """Returns a short hash of `cc --version`, or None when there is no such compiler."""
+    if shutil.which(cc) is None:
+        return None
+    version = subprocess.run([cc, "--version"], capture_output=True, check=True).stdout
+    return hashlib.sha256(version).hexdigest()[:8]
+
+
+def _shared_object(fn: ca.Function) -> Path | None:
+    """Returns the cached shared object of `fn` for this machine, compiling it when a C compiler exists;
+    None when there is neither a compiler nor a precompiled object."""
+    cc = os.environ.get("CC", "gcc")
+    compiler = _compiler_id(cc)
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False, "casadi_int": "long long"})
         gen.add(fn)
         gen.generate(f"{tmp}/")
         source = Path(tmp) / f"{fn.name()}.c"
-        digest = hashlib.sha256(source.read_bytes() + ca.__version__.encode()).hexdigest()[:16]
-        target = cache_dir() / f"{fn.name()}_{digest}.so"
+        digest = hashlib.sha256(source.read_bytes() + ca.__version__.encode() + " ".join(_FLAGS).encode()).hexdigest()[:16]
+        stem = f"{fn.name()}_{digest}.{platform.machine()}"
+        if compiler is None:
+            prebuilt = sorted(cache_dir().glob(f"{stem}.*.so"))
+            if not prebuilt:
+                _log.warning("%s: no C compiler (%s) and no kernel precompiled for %s in %s: CasADi's virtual machine "
+                             "evaluates it (about 2x slower)", fn.name(), cc, platform.machine(), cache_dir())
+            return prebuilt[0] if prebuilt else None
+        target = cache_dir() / f"{stem}.{compiler}.so"
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             partial = target.with_suffix(f".{os.getpid()}.tmp")
-            cc = os.environ.get("CC", "gcc")
-            subprocess.run([cc, "-O1", "-fPIC", "-shared", str(source), "-o", str(partial)], check=True)
+            subprocess.run([cc, *_FLAGS, str(source), "-o", str(partial)], check=True)
             partial.replace(target)  # atomic: concurrent builders never load a half-written file
     return target
 
@@ -69,9 +104,10 @@ class Compiled:
         self._outs = [np.zeros(sp.shape, order="F") for sp in self._out_sp]
         self._nnz = [np.zeros(sp.nnz()) for sp in self._out_sp]
         self._fn = fn
-        self.native = jit_enabled() if native is None else native
+        path = _shared_object(fn) if (jit_enabled() if native is None else native) else None
+        self.native = path is not None
         if self.native:
-            self._load(_build(fn))
+            self._load(path)
 
     def _load(self, path: Path) -> None:
         lib = ctypes.CDLL(str(path))

@@ -25,6 +25,9 @@ SERVICE_COMMANDS = {
     "codec-server": ("services.codec_trainer.main", "serve_cli", "serve codec bundles on Zenoh"),
     "codecs": ("services.codec_trainer.main", "codecs_cli", "list installed codecs"),
     "train": ("services.codec_trainer.main", "train_cli", "record data, train and export codecs"),
+    "router": ("services.router", "main", "run a Zenoh router (a Python process; any Zenoh config file)"),
+    "health": ("services.health", "main", "exit 0 when a service is up (container health checks)"),
+    "dashboard": ("services.dashboard", "main", "check every Grafana dashboard query against a Prometheus"),
     "swarm": ("services.swarm", "cli", "start a local multi-process swarm and run one scenario"),
     "reproduce": ("services.reproduce", "cli", "reproduce the paper's tables and figures"),
 }

@@ -1,8 +1,11 @@
-"""A Zenoh router in a Python process (what `dmpc swarm` starts when no zenohd is around).
+"""A Zenoh router in a Python process: what `dmpc swarm` starts, and the router of the offline compose swarm.
 
-    python -m services.router --listen tcp/127.0.0.1:7447
+    dmpc router --listen tcp/127.0.0.1:7447
+    dmpc router --config deploy/zenoh/router.json5        # any Zenoh option, from Zenoh's own config format
 
-Runs until SIGTERM or Ctrl-C. Multicast scouting is off unless --multicast-scouting is given.
+Runs until SIGTERM or Ctrl-C. Multicast scouting is off unless --multicast-scouting is given or the
+config file turns it on. zenohd's plugins (REST, storage) do not exist in a Python router; a
+`plugins` section in the file is ignored.
 """
 
 from __future__ import annotations
@@ -12,25 +15,51 @@ import json
 import signal
 import sys
 import threading
+from pathlib import Path
 
 import zenoh
 
 
+def router_config(config: Path | None, listen: list[str], multicast_scouting: bool) -> zenoh.Config:
+    """Returns the router's Zenoh configuration: the file's (if any), in router mode, with the given listen endpoints."""
+    if config is not None:
+        try:
+            conf = zenoh.Config.from_file(str(config))
+        except Exception as err:  # zenoh raises ZError for a missing file and for bad JSON5 alike
+            raise SystemExit(f"dmpc router: cannot read Zenoh config {config}: {err}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    conf.insert_json5("mode", '"router"')
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    elif config is None:
+        conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:7447"]')
+    if multicast_scouting:
+        conf.insert_json5("scouting/multicast/enabled", "true")
+    return conf
+
+
+def parser() -> argparse.ArgumentParser:
+    """Returns the parser of `dmpc router`."""
+    p = argparse.ArgumentParser(prog="dmpc router", description="Zenoh router for a swarm")
+    p.add_argument("--config", type=Path, default=None, help="Zenoh config file (JSON5), e.g. deploy/zenoh/router.json5")
+    p.add_argument("--listen", default="", help="endpoints, comma-separated (default: the file's, else tcp/127.0.0.1:7447)")
+    p.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     """Runs the router; returns the exit code."""
-    p = argparse.ArgumentParser(prog="python -m services.router", description="Zenoh router for a local swarm")
-    p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoints, comma-separated")
-    p.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting")
-    args = p.parse_args(argv)
+    args = parser().parse_args(argv)
     zenoh.init_log_from_env_or("error")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([e for e in args.listen.split(",") if e]))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(args.multicast_scouting))
+    conf = router_config(args.config, [e for e in args.listen.split(",") if e], args.multicast_scouting)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with zenoh.open(conf):
-        print(f"router listening on {args.listen}", file=sys.stderr, flush=True)
+        endpoints = json.loads(conf.get_json("listen/endpoints"))
+        print(f"router listening on {','.join(endpoints) if isinstance(endpoints, list) else endpoints}",
+              file=sys.stderr, flush=True)
         try:
             stop.wait()
         except KeyboardInterrupt:

@@ -55,3 +55,21 @@ def test_bad_input_is_one_line_and_exit_code_2(args, needle):
     assert "Traceback" not in proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and needle in lines[0]
+
+
+# The runtime image has no torch: every command it runs must import and parse its settings without it.
+# (`dmpc codec-server` once crashed there because its settings module imported the torch models.)
+NO_TORCH = "import sys; sys.modules['torch'] = None; from services.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+@pytest.mark.parametrize("command", ["agent", "simulator", "metrics", "codec-server", "codecs"])
+def test_runtime_commands_work_without_torch(command):
+    proc = subprocess.run([sys.executable, "-c", NO_TORCH, command, "--help"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "torch" not in proc.stderr
+
+
+def test_the_torch_blocker_is_effective():
+    proc = subprocess.run([sys.executable, "-c", NO_TORCH, "train", "build", "--quick", "--out", "/nonexistent/x"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "torch" in proc.stderr

@@ -3,10 +3,11 @@
 #   cp agent.env.example .env     # set DMPC_AGENT_ID, DMPC_AGENTS, DMPC_ROUTER, DMPC_SWARM
 #   docker compose -f compose.agent.yaml up -d
 #
-# Host networking: Zenoh and the Prometheus endpoint (port 9100) sit directly on the Pi's
-# address, with no port mapping, and the laptop's Prometheus scrapes <pi>:9100
-# (deploy/prometheus/targets/). `restart: unless-stopped` and Docker's own unit bring the agent
-# back after a reboot; no extra systemd unit is needed. See README.md beside this file.
+# (`dmpc fleet deploy` on the laptop starts the same container on every Pi without this file: see
+# README.md beside it.) Host networking: Zenoh and the Prometheus endpoint (port 9100) sit directly on
+# the Pi's address, and the laptop's Prometheus scrapes <pi>:9100 (deploy/prometheus/targets/).
+# `restart: unless-stopped` and Docker's own unit bring the agent back after a reboot. Logs are capped
+# (3 x 10 MB) to spare the SD card.
 name: dmpc-pi
 
 services:
@@ -14,6 +15,11 @@ services:
     image: ${DMPC_IMAGE:-dmpc-agent:0.1.0-arm64}
     network_mode: host
     restart: unless-stopped
+    logging:
+      driver: json-file
+      options:
+        max-size: "10m"
+        max-file: "3"
     command:
       - dmpc
       - agent
@@ -30,15 +36,10 @@ services:
       DMPC_NO_MULTICAST_SCOUTING: "true"
       DMPC_METRICS_PORT: "9100"
       DMPC_LOG_LEVEL: info
-    volumes:
-      - casadi-cache:/var/cache/dmpc   # sizes other than the image's warm ones compile once
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9100/metrics', timeout=2)"]
+      test: ["CMD", "dmpc", "health", "metrics"]
       interval: 10s
-      timeout: 3s
+      timeout: 5s
       retries: 5
       start_period: 120s
       start_interval: 2s
-
-volumes:
-  casadi-cache:

@@ -9,6 +9,9 @@ global:
   external_labels:
     project: dmpc
 
+# Alerts (agent down, info received below 0.9, iteration p99 over its budget); checked by promtool.
+rule_files: [/etc/prometheus/alerts.yml]
+
 scrape_configs:
   # All agents of the compose swarm: the network alias `agents` resolves to every agent
   # container, so adding agents needs no change here.

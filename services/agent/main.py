@@ -35,7 +35,7 @@ from schemas import keys, wire
 from schemas.messages import AgentStats, Input, Plan, RunControl, State
 from services.agent import telemetry as tm
 from services.agent.config import AgentConfig
-from services.agent.inbox import Inbox
+from services.agent.inbox import OUTCOMES, Inbox
 from services.settings import run_cli, service_session
 
 BOX_SLACK = 2.0  # a decoded plan beyond twice the input box is hostile, not a codec error
@@ -93,7 +93,8 @@ class AgentNode:
         self.config, self.session, self.codec, self.log = config, session, codec, log
         self.index, self.agents, self.horizon = config.agent_id, config.agents, config.horizon
         self.problem = FormationProblem(self.agents, self.horizon, box=InputBox())
-        self.label = str(self.index)
+        self.ids = (config.swarm, config.codec, str(self.index))  # telemetry.IDS
+        tm.declare(self.ids, [j for j in range(self.agents) if j != self.index], OUTCOMES)
         self.events: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
         self.stopping = threading.Event()
         self.alive: set[int] = set()
@@ -164,7 +165,7 @@ class AgentNode:
         try:
             self.events.put_nowait(event)
         except queue.Full:
-            tm.INVALID_MESSAGES.labels(self.label, "overflow").inc()
+            tm.INVALID_MESSAGES.labels(*self.ids, "overflow").inc()
 
     # --- event handling on the main thread ---
     def _peer_label(self, peer: int | None) -> str:
@@ -190,7 +191,7 @@ class AgentNode:
         elif kind == "run":
             self._receive_run(event[1])
         elif kind == "bad":
-            tm.INVALID_MESSAGES.labels(self.label, event[1]).inc()
+            tm.INVALID_MESSAGES.labels(*self.ids, event[1]).inc()
             self.invalid_other += 1
             self.log.debug("dropped a malformed %s message: %s", event[1], event[2])
 
@@ -230,7 +231,7 @@ class AgentNode:
     def _receive_plan(self, msg: Plan) -> None:
         started = time.perf_counter()
         plan = self._decode(msg.payload)
-        tm.DECODE_SECONDS.labels(self.label).observe(time.perf_counter() - started)
+        tm.DECODE_SECONDS.labels(*self.ids).observe(time.perf_counter() - started)
         self.step_times.decode_s += time.perf_counter() - started
         if plan is None:
             self.inbox.invalid(msg.agent)
@@ -242,7 +243,7 @@ class AgentNode:
         for (peer, outcome), n in self.inbox.counts.items():
             delta = n - self.reported[(peer, outcome)]
             if delta > 0:
-                tm.PLANS_RECEIVED.labels(self.label, str(peer), outcome).inc(delta)
+                tm.PLANS_RECEIVED.labels(*self.ids, str(peer), outcome).inc(delta)
                 self.reported[(peer, outcome)] = n
 
     def _decode(self, payload: bytes) -> np.ndarray | None:
@@ -307,7 +308,8 @@ class AgentNode:
         self.reported = Counter()
         self.step_times = StepTimes()
         self.sent = self.republished = 0
-        tm.INFO_RECEIVED.labels(self.label).set(1.0)
+        tm.INFO_RECEIVED.labels(*self.ids).set(1.0)
+        tm.ITERATION_BUDGET_SECONDS.labels(*self.ids).set(run.dt_s / run.iterations)
         self.log.info("run %s: %s, %d steps, p_bar=%d, policy %s", run.run_id, run.mode, run.steps,
                       run.iterations, solver.policy)
         t_next = 0
@@ -360,9 +362,9 @@ class AgentNode:
             times.solve_s += (solved - started) + (finished - combining)
             times.encode_s += encoded - solved
             times.iteration_s.append(finished - started)
-            tm.SOLVE_SECONDS.labels(self.label).observe((solved - started) + (finished - combining))
-            tm.ENCODE_SECONDS.labels(self.label).observe(encoded - solved)
-            tm.ITERATION_SECONDS.labels(self.label).observe(finished - started)
+            tm.SOLVE_SECONDS.labels(*self.ids).observe((solved - started) + (finished - combining))
+            tm.ENCODE_SECONDS.labels(*self.ids).observe(encoded - solved)
+            tm.ITERATION_SECONDS.labels(*self.ids).observe(finished - started)
         if realtime and self.next_state is not None:
             return
         value = float(agent.value_function)
@@ -377,12 +379,12 @@ class AgentNode:
         data = wire.encode(message)
         self.plan_pubs[self.run.mode if self.run else "sync"].put(data)
         self.sent += 1
-        tm.PLANS_SENT.labels(self.label).inc()
-        tm.PLAN_BYTES.labels(self.label).inc(len(data))
-        tm.PLAN_MESSAGE_BYTES.labels(self.label).set(len(data))
+        tm.PLANS_SENT.labels(*self.ids).inc()
+        tm.PLAN_BYTES.labels(*self.ids).inc(len(data))
+        tm.PLAN_MESSAGE_BYTES.labels(*self.ids).set(len(data))
         if republish:
             self.republished += 1
-            tm.PLANS_REPUBLISHED.labels(self.label).inc()
+            tm.PLANS_REPUBLISHED.labels(*self.ids).inc()
         return message
 
     def _live_peers(self) -> list[int]:
@@ -420,9 +422,9 @@ class AgentNode:
         self._report_outcomes()
         inbox = self.inbox
         info = inbox.info_received()
-        tm.INFO_RECEIVED.labels(self.label).set(info)
-        tm.VALUE_FUNCTION.labels(self.label).set(value)
-        tm.TIME_STEP.labels(self.label).set(t)
+        tm.INFO_RECEIVED.labels(*self.ids).set(info)
+        tm.VALUE_FUNCTION.labels(*self.ids).set(value)
+        tm.TIME_STEP.labels(*self.ids).set(t)
         stats = AgentStats(agent=self.index, t=t, value_function=value if np.isfinite(value) else 0.0,
                            expected=inbox.expected, in_time=inbox.total("in_time"), late=inbox.total("late"),
                            stale=inbox.total("stale"), invalid=inbox.total("invalid"), sent=self.sent,

@@ -9,8 +9,11 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from services.codec_trainer.models import NAMES
 from services.settings import ConnectionSettings
+
+# The paper's six learned codecs (torch modules in models.py). Named here, not imported from there, so
+# that the codec server in the runtime image (no torch) can read its settings.
+NAMES = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
 
 # The paper's numbers (section 4), for the manifests' record of what was scaled down.
 PAPER = {"scenarios_main": 2000, "scenarios_per_extra_horizon": 200, "max_epochs": 200}

@@ -16,11 +16,12 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from services.codec_trainer.config import NAMES
+
 LATENT = 10
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU, "identity": nn.Identity}
 LSTM_DECODED = ("cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh")
 FIXED_HORIZON = ("shred", "ae")
-NAMES = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
 
 
 @dataclass(frozen=True)

@@ -27,12 +27,18 @@ from services.settings import run_cli, service_session
 
 STATS_GRACE_S = 1.0  # after the stop message, wait this long for the agents' last statistics
 
-SWARM_INFO_RECEIVED = Gauge("dmpc_swarm_info_received_ratio", "Plans used in time / plans expected, all agents")
-SWARM_VALUE_FUNCTION = Gauge("dmpc_swarm_value_function", "Value function of the last step (agent 0's)")
-SWARM_TIME_STEP = Gauge("dmpc_swarm_time_step", "Last time step t the simulator applied")
-SWARM_AGENTS_ALIVE = Gauge("dmpc_swarm_agents_alive", "Agents with a liveliness token")
-SWARM_INVALID = Counter("dmpc_swarm_invalid_messages_total", "Malformed messages dropped", ["key"])
-SWARM_RUNS = Counter("dmpc_swarm_runs_total", "Runs recorded, by how they ended", ["reason"])
+# Every metric has the labels `swarm` and `codec` (the current run's; "none" before the first run), so that two
+# swarms on one Prometheus never sum together and a dashboard can select a codec.
+IDS = ["swarm", "codec"]
+SWARM_INFO_RECEIVED = Gauge("dmpc_swarm_info_received_ratio", "Plans used in time / plans expected, all agents", IDS)
+SWARM_VALUE_FUNCTION = Gauge("dmpc_swarm_value_function", "Value function of the last step (agent 0's)", IDS)
+SWARM_TIME_STEP = Gauge("dmpc_swarm_time_step", "Last time step t the simulator applied", IDS)
+SWARM_AGENTS_ALIVE = Gauge("dmpc_swarm_agents_alive", "Agents with a liveliness token", IDS)
+SWARM_INVALID = Counter("dmpc_swarm_invalid_messages_total", "Malformed messages dropped", [*IDS, "key"])
+SWARM_RUNS = Counter("dmpc_swarm_runs_total", "Runs recorded, by how they ended", [*IDS, "reason"])
+SWARM_AGENT_UP = Gauge("dmpc_swarm_agent_up", "1 while the agent's liveliness token is visible, 0 once it is gone "
+                       "(agents of the last run and agents ever seen)", [*IDS, "agent"])
+GAUGES = (SWARM_INFO_RECEIVED, SWARM_VALUE_FUNCTION, SWARM_TIME_STEP, SWARM_AGENTS_ALIVE, SWARM_AGENT_UP)
 
 
 class MetricsNode:
@@ -52,6 +58,9 @@ class MetricsNode:
         # key only, so its last step record can arrive after the next run's start.
         self.closing: tuple[RunRecord, RunControl, float] | None = None
         self.done = 0  # runs recorded
+        self.ids = (config.swarm, "none")  # IDS: the codec becomes the current run's
+        self.known: set[str] = set()  # agent ids of the last run and every agent ever alive
+        SWARM_AGENTS_ALIVE.labels(*self.ids).set(0)
         swarm = config.swarm
         self.subs = [
             session.declare_subscriber(keys.run_key(swarm), self._on_run),
@@ -63,7 +72,7 @@ class MetricsNode:
         try:
             self.events.put(("run", wire.decode(sample.payload.to_bytes(), RunControl)))
         except wire.WireError:
-            SWARM_INVALID.labels("run").inc()
+            SWARM_INVALID.labels(*self.ids, "run").inc()
 
     def _on_stats(self, sample: zenoh.Sample) -> None:
         who = keys.last_segment(str(sample.key_expr))
@@ -76,7 +85,7 @@ class MetricsNode:
                 raise wire.WireError(f"agent id {msg.agent} does not match key {sample.key_expr}")
             self.events.put(("stats", msg))
         except wire.WireError:
-            SWARM_INVALID.labels("stats").inc()
+            SWARM_INVALID.labels(*self.ids, "stats").inc()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         ident = keys.last_segment(str(sample.key_expr))
@@ -96,7 +105,7 @@ class MetricsNode:
                 if rec and not self.run_over:  # agents leave after the stop message: that is no loss
                     rec.event("agent_lost", agent=int(ident) if ident.isdigit() else ident, t=self.last_t)
                     self.log.warning("agent %s lost at step %d", ident, self.last_t)
-            SWARM_AGENTS_ALIVE.set(len(self.alive))
+            self._agents_up()
         elif kind == "run":
             msg: RunControl = event[1]
             if msg.command == "start" and (rec is None or rec.start.run_id != msg.run_id):
@@ -108,6 +117,9 @@ class MetricsNode:
                     self._close_run()
                 if self.config.runs and self.done + (self.closing is not None) >= self.config.runs:
                     return
+                self.known |= {str(i) for i in range(len(msg.scenario.formation))}
+                self._relabel(msg.codec)
+                self._agents_up()
                 folder = self.config.out if self.config.flat else self.config.out / msg.run_id
                 self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
                 self.log.info("recording run %s into %s", msg.run_id, folder)
@@ -118,20 +130,36 @@ class MetricsNode:
             step: StepRecord = event[1]
             rec.step(step)
             self.last_t = step.t
-            SWARM_TIME_STEP.set(step.t)
-            SWARM_VALUE_FUNCTION.set(rec.value_of(step))
+            SWARM_TIME_STEP.labels(*self.ids).set(step.t)
+            SWARM_VALUE_FUNCTION.labels(*self.ids).set(rec.value_of(step))
         elif kind == "step" and self.closing and event[1].run_id == self.closing[0].start.run_id:
             self.closing[0].step(event[1])
         elif kind == "stats" and rec:
             rec.agent_stats(event[1])
             expected = sum(s.expected for s in rec.latest.values())
             in_time = sum(s.in_time for s in rec.latest.values())
-            SWARM_INFO_RECEIVED.set(in_time / expected if expected else 1.0)
+            SWARM_INFO_RECEIVED.labels(*self.ids).set(in_time / expected if expected else 1.0)
+
+    def _relabel(self, codec: str) -> None:
+        """Returns nothing; moves the swarm's gauges to the series of `codec` (the old codec's series go)."""
+        if codec == self.ids[1]:
+            return
+        for gauge in GAUGES:
+            gauge.clear()
+        self.ids = (self.config.swarm, codec)
+        self._agents_up()
+
+    def _agents_up(self) -> None:
+        """Returns nothing; sets the alive count and one up/down series per known agent."""
+        SWARM_AGENTS_ALIVE.labels(*self.ids).set(len(self.alive))
+        self.known |= self.alive
+        for ident in self.known:
+            SWARM_AGENT_UP.labels(*self.ids, ident).set(1 if ident in self.alive else 0)
 
     def _finish(self, record: RunRecord, stop: RunControl | None) -> dict:
         """Writes a run's summary (with its stop message, if one came); returns it."""
         summary = record.finish(stop)
-        SWARM_RUNS.labels(stop.reason if stop else "unfinished").inc()
+        SWARM_RUNS.labels(*self.ids, stop.reason if stop else "unfinished").inc()
         self.log.info("run %s recorded: %d steps, info received %.3f", summary["run_id"], summary["steps"],
                       summary["info_received"])
         self.done += 1

@@ -1,0 +1,69 @@
+# promtool test rules deploy/prometheus/alerts.test.yml: each alert fires on the series that should
+# fire it, and stays quiet on the healthy ones.
+rule_files: [alerts.yml]
+evaluation_interval: 5s
+tests:
+  - interval: 5s
+    input_series:
+      - series: 'dmpc_swarm_agent_up{swarm="lab", codec="shred", agent="2"}'
+        values: '1 1 1 0 0 0 0 0'
+      - series: 'dmpc_swarm_agent_up{swarm="lab", codec="shred", agent="1"}'
+        values: '1 1 1 1 1 1 1 1'
+      - series: 'up{job="dmpc-agent", instance="10.0.0.5:9100"}'
+        values: '1 0 0 0 0 0 0 0 0 0'
+    alert_rule_test:
+      - alertname: DmpcAgentDown
+        eval_time: 10s
+        exp_alerts: []
+      - alertname: DmpcAgentDown
+        eval_time: 30s
+        exp_alerts:
+          - exp_labels: {severity: critical, swarm: lab, codec: shred, agent: "2"}
+            exp_annotations:
+              summary: "agent 2 of swarm lab is gone"
+              description: "Its liveliness token vanished from the router. The formation cannot finish its task without it."
+      - alertname: DmpcTargetDown
+        eval_time: 45s
+        exp_alerts:
+          - exp_labels: {severity: warning, job: dmpc-agent, instance: "10.0.0.5:9100"}
+            exp_annotations:
+              summary: "dmpc-agent target 10.0.0.5:9100 does not answer Prometheus"
+  - interval: 5s
+    input_series:
+      - series: 'dmpc_info_received_ratio{swarm="lab", codec="none", agent="0"}'
+        values: '0.95 0.8 0.8 0.8 0.8 0.8 0.8 0.8 0.8'
+      - series: 'dmpc_info_received_ratio{swarm="lab", codec="none", agent="1"}'
+        values: '0.95 0.95 0.95 0.95 0.95 0.95 0.95 0.95 0.95'
+    alert_rule_test:
+      - alertname: DmpcInfoReceivedLow
+        eval_time: 40s
+        exp_alerts:
+          - exp_labels: {severity: warning, swarm: lab, codec: none, agent: "0"}
+            exp_annotations:
+              summary: "agent 0 (lab, none) receives 80% of the plans in time"
+              description: "Below 0.9 the controller works from stale plans; look at the channel (Wi-Fi load) and the codec."
+  - interval: 15s
+    input_series:
+      # agent 0: every iteration in the 0.1 s bucket, budget 0.083 s (dt 0.25 s, p_bar 3): over budget.
+      - series: 'dmpc_iteration_seconds_bucket{swarm="lab", codec="shred", agent="0", le="0.05"}'
+        values: '0+0x20'
+      - series: 'dmpc_iteration_seconds_bucket{swarm="lab", codec="shred", agent="0", le="0.1"}'
+        values: '0+100x20'
+      - series: 'dmpc_iteration_seconds_bucket{swarm="lab", codec="shred", agent="0", le="+Inf"}'
+        values: '0+100x20'
+      - series: 'dmpc_iteration_budget_seconds{swarm="lab", codec="shred", agent="0"}'
+        values: '0.0833+0x20'
+      # agent 1: every iteration under 1 ms: quiet.
+      - series: 'dmpc_iteration_seconds_bucket{swarm="lab", codec="shred", agent="1", le="0.001"}'
+        values: '0+100x20'
+      - series: 'dmpc_iteration_seconds_bucket{swarm="lab", codec="shred", agent="1", le="+Inf"}'
+        values: '0+100x20'
+      - series: 'dmpc_iteration_budget_seconds{swarm="lab", codec="shred", agent="1"}'
+        values: '0.0833+0x20'
+    alert_rule_test:
+      - alertname: DmpcIterationOverBudget
+        eval_time: 3m
+        exp_alerts:
+          - exp_labels: {severity: warning, swarm: lab, codec: shred, agent: "0"}
+            exp_annotations:
+              summary: "agent 0 (lab): iteration p99 99.5ms is over its budget"

@@ -1,0 +1,282 @@
+"""The deployment, run for real: images built, `docker compose up`, results read from outside the containers.
+
+    make e2e                                  # = python -m services.e2e (root; installs and starts Docker if need be)
+    python -m services.e2e --skip-arm64       # without the emulated Raspberry Pi agent
+
+1. `deploy/images.sh`: the runtime image for amd64 and arm64 (Debian-package bases when no registry
+   answers) and the offline Prometheus; their sizes.
+2. `docker compose -f compose.yaml -f deploy/offline/compose.yaml up -d` (project `dmpc-e2e`): one
+   realtime run of 4 agents with SHRED. Checked from outside: every container with a health check
+   became healthy; the run record in the `runs` volume has every step of every agent; Prometheus has
+   `dmpc_info_received_ratio` for all 4 agents; every query of every dashboard panel returns a series.
+3. `docker compose stop agent-2`: the DmpcAgentDown alert fires for agent 2.
+4. The Pi path, emulated: agent-3 runs the arm64 image (qemu-user) beside three amd64 agents in a
+   sync run; its plans are counted in the record, and its mean iteration time is reported.
+5. `docker compose down -v` leaves no container, network or volume of the project.
+
+Progress goes to stderr; the last stdout line is one JSON object (images, healthy, agents, steps,
+info_received, panels_with_data, panels, alert, arm64, seconds). Exit 1 with the reason when a
+check fails; the containers' last log lines are printed and everything is taken down either way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+from services.dashboard import DASHBOARD, check
+
+REPO = Path(__file__).resolve().parent.parent
+PROJECT = "dmpc-e2e"
+AGENTS = 4
+HEALTHCHECKED = ["router", "codec-server", "metrics", "agent-0", "agent-1", "agent-2", "agent-3", "simulator", "prometheus"]
+
+
+class E2EError(Exception):
+    """A check failed: the message says which and what was seen."""
+
+
+def log(message: str) -> None:
+    print(f"e2e [{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+class Compose:
+    """`docker compose` of the e2e project with the offline override, and what it runs."""
+
+    def __init__(self, env: dict[str, str], extra_files: tuple[str, ...] = ()):
+        self.env = {**os.environ, **env}
+        self.files = ["compose.yaml", "deploy/offline/compose.yaml", *extra_files]
+
+    def __call__(self, *args: str, check: bool = True, capture: bool = True, timeout: float = 600,
+                 env: dict[str, str] | None = None) -> str:
+        cmd = ["docker", "compose", "-p", PROJECT, *[a for f in self.files for a in ("-f", f)], *args]
+        proc = subprocess.run(cmd, cwd=REPO, env={**self.env, **(env or {})}, text=True, timeout=timeout,
+                              capture_output=capture)
+        if check and proc.returncode != 0:
+            raise E2EError(f"`docker compose {' '.join(args)}` failed: {(proc.stderr or '')[-2000:]}")
+        return proc.stdout or ""
+
+    def containers(self) -> list[dict]:
+        """Returns `docker compose ps -a` as dicts (Service, State, Health, ExitCode)."""
+        out = self("ps", "-a", "--format", "json")
+        lines = [line for line in out.splitlines() if line.strip()]
+        if len(lines) == 1 and lines[0].startswith("["):
+            return json.loads(lines[0])
+        return [json.loads(line) for line in lines]
+
+
+def wait(what: str, predicate, timeout_s: float, every_s: float = 2.0):
+    """Returns predicate()'s first truthy value; raises E2EError after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise E2EError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(every_s)
+
+
+def prometheus_query(url: str, expr: str) -> list[dict]:
+    with urllib.request.urlopen(f"{url}/api/v1/query?{urllib.parse.urlencode({'query': expr})}", timeout=10) as r:
+        return json.load(r)["data"]["result"]
+
+
+def run_to_end(compose: Compose, healthy: set[str], timeout_s: float) -> None:
+    """Returns when the simulator container exited 0, collecting every service seen healthy on the way."""
+    def simulator_done():
+        states = compose.containers()
+        for c in states:
+            if c.get("Health") == "healthy":
+                healthy.add(c["Service"])
+            if c["Service"] != "simulator" and c.get("State") == "exited" and c["Service"] != "grafana":
+                raise E2EError(f"{c['Service']} exited ({c.get('ExitCode')}) during the run")
+        sim = [c for c in states if c["Service"] == "simulator"]
+        if sim and sim[0].get("State") == "exited":
+            if sim[0].get("ExitCode") != 0:
+                raise E2EError(f"the simulator exited with {sim[0].get('ExitCode')}")
+            return True
+        return False
+
+    wait("the simulator to finish its run", simulator_done, timeout_s)
+
+
+def read_records(compose: Compose) -> dict[str, list[dict]]:
+    """Returns {run_id: [record.jsonl objects]} of every run in the metrics service's `runs` volume."""
+    with tempfile.TemporaryDirectory() as tmp:
+        compose("cp", "metrics:/var/lib/dmpc/runs", tmp)
+        return {p.parent.name: [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+                for p in Path(tmp, "runs").glob("*/record.jsonl")}
+
+
+def check_record(lines: list[dict], agents: int) -> dict:
+    """Returns {run_id, steps, agents, ..., per_agent: {i: {sent, mean_iteration_s, mean_solve_s}}} of a finished
+    run; raises E2EError when a step or an agent's statistics are missing."""
+    start = next(x for x in lines if x["type"] == "start")
+    steps = [x for x in lines if x["type"] == "step"]
+    summary = next((x for x in lines if x["type"] == "summary"), None)
+    if summary is None:
+        raise E2EError(f"run {start['run_id']} has no summary line")
+    if len(steps) != start["steps"] or [s["t"] for s in steps] != list(range(start["steps"])):
+        raise E2EError(f"run {start['run_id']}: {len(steps)} step lines, {start['steps']} planned")
+    gaps = [(s["t"], sorted(set(map(str, range(agents))) - set(s["agents"]))) for s in steps
+            if set(s["agents"]) != set(map(str, range(agents)))]
+    if gaps:
+        raise E2EError(f"run {start['run_id']}: steps without every agent's statistics, e.g. {gaps[:3]}")
+    per_agent = {}
+    for i in map(str, range(agents)):
+        sent = steps[-1]["agents"][i]["sent"]
+        if sent <= 0:
+            raise E2EError(f"run {start['run_id']}: agent {i} sent no plan")
+        iteration = [s["agents"][i]["iteration_s"] for s in steps]
+        # Own compute per iteration (propose + combine): in sync mode iteration_s also waits for the slowest peer.
+        solve = [s["agents"][i]["solve_s"] / start["iterations"] for s in steps]
+        per_agent[i] = {"sent": sent, "mean_iteration_s": sum(iteration) / len(iteration),
+                        "mean_solve_s": sum(solve) / len(solve)}
+    return {"run_id": start["run_id"], "steps": len(steps), "agents": agents, "mode": start["mode"],
+            "codec": start["codec"], "final_cost": summary["final_cost"], "info_received": summary["info_received"],
+            "per_agent": per_agent}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m services.e2e", description=__doc__.splitlines()[0])
+    p.add_argument("--skip-build", action="store_true", help="use the images already built")
+    p.add_argument("--skip-arm64", action="store_true", help="no emulated arm64 agent (amd64 images only)")
+    p.add_argument("--duration-s", type=float, default=30.0, help="simulated time of the realtime run")
+    p.add_argument("--codec", default="shred")
+    args = p.parse_args(argv)
+    started = time.monotonic()
+    result: dict = {}
+    env = {"DMPC_SWARM": "e2e", "GRAFANA_ADMIN_PASSWORD": "unused-offline", "COMPOSE_PROFILES": "local",
+           "DMPC_AGENTS": str(AGENTS), "DMPC_CODEC": args.codec, "DMPC_TIMING": "realtime", "DMPC_ITERATIONS": "3",
+           "DMPC_DURATION_S": str(args.duration_s), "DMPC_RUNS": "1", "DMPC_IMAGE": "dmpc-agent:local"}
+    compose = Compose(env)
+    try:
+        if not args.skip_build:
+            log("building the images (deploy/images.sh)")
+            arches = "amd64" if args.skip_arm64 else "amd64,arm64"
+            out = subprocess.run(["deploy/images.sh", "--arch", arches], cwd=REPO, text=True, capture_output=True,
+                                 timeout=3600)
+            if out.returncode != 0:
+                raise E2EError(f"deploy/images.sh failed: {out.stderr[-3000:]}")
+            result["images"] = json.loads(out.stdout.strip().splitlines()[-1])["images"]
+        else:
+            subprocess.run(["deploy/offline/engine.sh"], cwd=REPO, check=True)
+        compose("down", "-v", "--remove-orphans", check=False)
+
+        log(f"docker compose up: {AGENTS} agents, {args.codec}, realtime, {args.duration_s:.0f} s")
+        compose("up", "-d", timeout=900)
+        healthy: set[str] = set()
+        run_to_end(compose, healthy, timeout_s=300 + args.duration_s * 3)
+        missing = sorted(set(HEALTHCHECKED) - healthy)
+        if missing:
+            raise E2EError(f"never seen healthy: {missing}")
+        result["healthy"] = sorted(healthy)
+        # The metrics service writes the summary after a grace period for the agents' last statistics.
+        records = wait("the run record's summary", lambda: (lambda r: r if r and all(
+            any(x["type"] == "summary" for x in lines) for lines in r.values()) else None)(read_records(compose)), 30)
+        if len(records) != 1:
+            raise E2EError(f"expected one run record, found {sorted(records)}")
+        realtime = check_record(next(iter(records.values())), AGENTS)
+        log(f"run record: {realtime['steps']} steps, {AGENTS} agents, info received {realtime['info_received']:.3f}, "
+            f"final value {realtime['final_cost']:.3g}")
+        result.update(agents=realtime["agents"], steps=realtime["steps"], info_received=realtime["info_received"],
+                      final_cost=realtime["final_cost"])
+
+        port = compose("port", "prometheus", "9090").strip().rsplit(":", 1)[-1]
+        prometheus = f"http://127.0.0.1:{port}"
+
+        def all_agents_scraped():
+            series = prometheus_query(prometheus, 'dmpc_info_received_ratio{swarm="e2e"}')
+            return series if len({s["metric"]["agent"] for s in series}) == AGENTS else None
+
+        series = wait("dmpc_info_received_ratio of every agent in Prometheus", all_agents_scraped, 60)
+        result["prometheus_info_received"] = {s["metric"]["agent"]: float(s["value"][1]) for s in series}
+        dashboard = json.loads(DASHBOARD.read_text())
+        panels = wait("every dashboard panel to have data",
+                      lambda: (lambda r: r if r["panels_with_data"] == r["panels"] and not r["errors"] else None)(
+                          check(prometheus, dashboard, {"swarm": "e2e"})), 60, every_s=5)
+        result.update(panels_with_data=panels["panels_with_data"], panels=panels["panels"], queries=panels["queries"])
+        log(f"dashboard: {panels['panels_with_data']}/{panels['panels']} panels with data ({panels['queries']} queries)")
+
+        log("stopping agent-2: DmpcAgentDown must fire")
+        stopped = time.monotonic()
+        compose("stop", "agent-2")
+
+        def alert_firing():
+            with urllib.request.urlopen(f"{prometheus}/api/v1/alerts", timeout=10) as r:
+                alerts = json.load(r)["data"]["alerts"]
+            return [a for a in alerts if a["labels"].get("alertname") == "DmpcAgentDown" and a["state"] == "firing"]
+
+        firing = wait("the DmpcAgentDown alert to fire", alert_firing, 120)
+        if {a["labels"].get("agent") for a in firing} != {"2"}:
+            raise E2EError(f"DmpcAgentDown fired for {[a['labels'] for a in firing]}, expected agent 2 only")
+        result["alert"] = {"name": "DmpcAgentDown", "agent": "2", "seconds_to_fire": round(time.monotonic() - stopped, 1)}
+        log(f"DmpcAgentDown firing for agent 2 after {result['alert']['seconds_to_fire']} s")
+
+        if not args.skip_arm64:
+            result["arm64"] = arm64_phase(env)
+        compose("down", "-v", "--remove-orphans")
+        leftovers = subprocess.run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={PROJECT}"],
+                                   capture_output=True, text=True).stdout.split()
+        leftovers += subprocess.run(["docker", "volume", "ls", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}"],
+                                    capture_output=True, text=True).stdout.split()
+        leftovers += subprocess.run(["docker", "network", "ls", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}"],
+                                    capture_output=True, text=True).stdout.split()
+        if leftovers:
+            raise E2EError(f"docker compose down left {leftovers}")
+        result["down_clean"] = True
+    except (E2EError, subprocess.TimeoutExpired, OSError) as err:
+        log(f"FAILED: {err}")
+        print(compose("logs", "--tail", "30", check=False)[-12000:], file=sys.stderr)
+        compose("down", "-v", "--remove-orphans", check=False)
+        result.update(error=str(err), seconds=round(time.monotonic() - started))
+        print(json.dumps(result))
+        return 1
+    result["seconds"] = round(time.monotonic() - started)
+    print(json.dumps(result))
+    return 0
+
+
+def arm64_phase(env: dict[str, str]) -> dict:
+    """Returns the mixed swarm's numbers: agent-3 on the arm64 image under emulation, a short sync run."""
+    mixed = Compose({**env, "DMPC_TIMING": "sync", "DMPC_DURATION_S": "5", "DMPC_START_TIMEOUT_S": "900"},
+                    extra_files=("deploy/offline/arm64-agent.yaml",))
+    log("the Pi path: agent-3 on the arm64 image (emulated), sync run of 20 steps")
+    before = set(read_records(mixed))
+    mixed("up", "-d", "agent-2", "agent-3")
+    arch = subprocess.run(["docker", "inspect", "-f", "{{.Image}}", f"{PROJECT}-agent-3-1"], capture_output=True, text=True).stdout
+    image_arch = subprocess.run(["docker", "image", "inspect", "-f", "{{.Architecture}}", arch.strip()],
+                                capture_output=True, text=True).stdout.strip()
+    if image_arch != "arm64":
+        raise E2EError(f"agent-3 runs an image of {image_arch or 'unknown'} architecture, not arm64")
+    mixed("up", "-d", "simulator")
+    healthy: set[str] = set()
+    run_to_end(mixed, healthy, timeout_s=1500)
+    records = wait("the mixed run's summary", lambda: (lambda r: r if len(set(r) - before) == 1 and any(
+        x["type"] == "summary" for x in r[max(set(r) - before)]) else None)(read_records(mixed)), 30)
+    new = sorted(set(records) - before)
+    if len(new) != 1:
+        raise E2EError(f"expected one new run record, found {new}")
+    run = check_record(records[new[0]], AGENTS)
+    agent3 = run["per_agent"]["3"]
+    native = sum(run["per_agent"][i]["mean_solve_s"] for i in "012") / 3
+    log(f"mixed swarm: {run['steps']} steps, agent 3 (arm64) sent {agent3['sent']} plans, info received "
+        f"{run['info_received']:.3f}; solve per iteration {agent3['mean_solve_s'] * 1e3:.1f} ms emulated vs "
+        f"{native * 1e3:.1f} ms native, iteration (sync, waits for the slowest) {agent3['mean_iteration_s'] * 1e3:.1f} ms")
+    return {"steps": run["steps"], "agent_3_plans_sent": agent3["sent"], "mode": run["mode"],
+            "info_received": run["info_received"], "final_cost": run["final_cost"],
+            "solve_s_per_iteration_arm64_emulated": round(agent3["mean_solve_s"], 5),
+            "solve_s_per_iteration_amd64": round(native, 5), "iteration_s_sync": round(agent3["mean_iteration_s"], 5)}
+
+
+if __name__ == "__main__":
+    sys.exit(main())
