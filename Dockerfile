@@ -96,7 +96,7 @@ EXPOSE 9100
 # Healthy = the Prometheus endpoint answers. compose.yaml gives the codec server and the router
 # checks of their own.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
-    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/metrics' % os.environ.get('DMPC_METRICS_PORT', '9100'), timeout=2)"]
+    CMD ["dmpc", "health", "metrics"]
 ENTRYPOINT ["/usr/bin/tini", "--"]
 CMD ["dmpc", "agent"]
 

@@ -28,6 +28,7 @@ SERVICE_COMMANDS = {
     "router": ("services.router", "main", "run a Zenoh router (a Python process; any Zenoh config file)"),
     "health": ("services.health", "main", "exit 0 when a service is up (container health checks)"),
     "dashboard": ("services.dashboard", "main", "check every Grafana dashboard query against a Prometheus"),
+    "fleet": ("services.fleet", "main", "start, check and stop the agents of a fleet file on their Docker hosts (Pis)"),
     "swarm": ("services.swarm", "cli", "start a local multi-process swarm and run one scenario"),
     "reproduce": ("services.reproduce", "cli", "reproduce the paper's tables and figures"),
 }

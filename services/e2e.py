@@ -11,11 +11,13 @@
    `dmpc_info_received_ratio` for all 4 agents; every query of every dashboard panel returns a series.
 3. `docker compose stop agent-2`: the DmpcAgentDown alert fires for agent 2.
 4. The Pi path, emulated: agent-3 runs the arm64 image (qemu-user) beside three amd64 agents in a
-   sync run; its plans are counted in the record, and its mean iteration time is reported.
+   sync run; its plans are counted in the record, and its compute time per iteration is reported.
 5. `docker compose down -v` leaves no container, network or volume of the project.
+6. `dmpc fleet` on the local engine as the Pis' Docker host: the image loaded from a tar, two agent
+   containers started and healthy, a sync run of a `dmpc simulator` on this machine with them, stop.
 
 Progress goes to stderr; the last stdout line is one JSON object (images, healthy, agents, steps,
-info_received, panels_with_data, panels, alert, arm64, seconds). Exit 1 with the reason when a
+info_received, panels_with_data, panels, alert, arm64, fleet, seconds). Exit 1 with the reason when a
 check fails; the containers' last log lines are printed and everything is taken down either way.
 """
 
@@ -225,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_arm64:
             result["arm64"] = arm64_phase(env)
         compose("down", "-v", "--remove-orphans")
+        result["fleet"] = fleet_phase()
         leftovers = subprocess.run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={PROJECT}"],
                                    capture_output=True, text=True).stdout.split()
         leftovers += subprocess.run(["docker", "volume", "ls", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}"],
@@ -280,3 +283,46 @@ def arm64_phase(env: dict[str, str]) -> dict:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def fleet_phase() -> dict:
+    """Returns what `dmpc fleet` did with the local engine as the Docker host of a 2-robot fleet."""
+    log("dmpc fleet: two agents on the local engine (image from a tar), a sync run, stop")
+    image, port = "dmpc-agent:fleet-e2e", 17461
+    dmpc = [sys.executable, "-m", "services.cli"]
+    router = subprocess.Popen([*dmpc, "router", "--listen", f"tcp/127.0.0.1:{port}"], cwd=REPO)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            tar = Path(tmp, "agent.tar")
+            subprocess.run(["docker", "tag", "dmpc-agent:local", image], check=True)
+            subprocess.run(["docker", "save", "-o", str(tar), image], check=True)
+            subprocess.run(["docker", "rmi", image], check=True, capture_output=True)
+            fleet_file = Path(tmp, "fleet.toml")
+            fleet_file.write_text(f'swarm = "e2e-fleet"\nrouter = "tcp/127.0.0.1:{port}"\nimage = "{image}"\n'
+                                  'codec = "none"\n[[agent]]\nhost = "unix:///var/run/docker.sock"\nmetrics_port = 19181\n'
+                                  '[[agent]]\nhost = "unix:///var/run/docker.sock"\nmetrics_port = 19182\n')
+            deployed = subprocess.run([*dmpc, "fleet", "deploy", str(fleet_file), "--tar", str(tar)], cwd=REPO,
+                                      capture_output=True, text=True, timeout=600)
+            rows = [json.loads(line) for line in deployed.stdout.splitlines() if line.startswith("{")]
+            if deployed.returncode != 0:
+                raise E2EError(f"dmpc fleet deploy: {rows} {deployed.stderr[-1500:]}")
+            loaded = "loaded from" in deployed.stderr
+            log(f"dmpc fleet deploy: {[(r['container'], r['health']) for r in rows]}")
+            sim = subprocess.run([*dmpc, "simulator", "--agents", "2", "--timing", "sync", "--duration-s", "2",
+                                  "--swarm", "e2e-fleet", "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+                                  "--no-multicast-scouting", "--metrics-port", "0", "--start-timeout-s", "120"],
+                                 cwd=REPO, capture_output=True, text=True, timeout=300)
+            if sim.returncode != 0:
+                raise E2EError(f"the simulator with the fleet's agents failed: {sim.stderr[-1500:]}")
+            status = subprocess.run([*dmpc, "fleet", "status", str(fleet_file)], cwd=REPO, capture_output=True, text=True)
+            after = [json.loads(line) for line in status.stdout.splitlines() if line.startswith("{")]
+            stopped = subprocess.run([*dmpc, "fleet", "stop", str(fleet_file)], cwd=REPO, capture_output=True, text=True)
+            if stopped.returncode != 0:
+                raise E2EError(f"dmpc fleet stop: {stopped.stdout} {stopped.stderr[-800:]}")
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+        subprocess.run(["docker", "rmi", "-f", image], capture_output=True)
+    return {"deployed": [{k: r[k] for k in ("agent", "container", "state", "health")} for r in rows],
+            "image_loaded_from_tar": loaded, "run_finished": True,
+            "healthy_after_run": all(r["health"] == "healthy" for r in after), "stopped": True}

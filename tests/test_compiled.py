@@ -73,3 +73,27 @@ def test_dmpc_jit_0_runs_the_virtual_machine(cache, monkeypatch):
     kernel = Compiled(_fn())
     assert not kernel.native and not list(cache.glob("*.so"))
     _check(kernel)
+
+
+_CONCURRENT = """
+import sys, numpy as np, casadi as ca
+from dmpc.compiled import Compiled
+x = ca.SX.sym("x", 3)
+k = Compiled(ca.Function("k_race", [x], [ca.sumsqr(x) * ca.sin(x[0]), ca.jacobian(ca.sin(x) * x[2], x)]))
+print(k.native, float(k(np.array([0.3, -1.2, 2.0]))[0][0, 0]))
+"""
+
+
+def test_concurrent_builders_share_one_cache_without_loading_a_half_written_object(cache):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "DMPC_CACHE_DIR": str(cache.parent)}
+    procs = [subprocess.Popen([sys.executable, "-c", _CONCURRENT], env=env, stdout=subprocess.PIPE, text=True)
+             for _ in range(4)]
+    outs = [p.communicate(timeout=120)[0].split() for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    expected = float(np.sum(np.array([0.3, -1.2, 2.0]) ** 2) * np.sin(0.3))
+    assert all(o[0] == "True" and float(o[1]) == pytest.approx(expected, rel=1e-14) for o in outs), outs
+    assert len(list(cache.glob("k_race_*.so"))) == 1 and not list(cache.glob("*.tmp"))

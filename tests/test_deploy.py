@@ -519,15 +519,6 @@ def test_metric_name_extraction():
     assert names == {"dmpc_x_bucket"}
 
 
-def _series_names() -> set[str]:
-    names = set()
-    for name, kind in {**AGENT_METRICS, **SWARM_METRICS}.items():
-        names.add(name)
-        if kind == "histogram":
-            names |= {f"{name}_bucket", f"{name}_sum", f"{name}_count"}
-    return names
-
-
 def test_dashboard_selects_swarm_and_codec_in_every_query():
     allowed = _series_names()
     dashboard = _dashboard()
