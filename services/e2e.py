@@ -30,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 import urllib.parse
 import urllib.request
 from pathlib import Path
@@ -237,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         if leftovers:
             raise E2EError(f"docker compose down left {leftovers}")
         result["down_clean"] = True
-    except (E2EError, subprocess.TimeoutExpired, OSError) as err:
+    except Exception as err:  # every failure, expected or not, still takes the swarm down and says why
+        if not isinstance(err, (E2EError, subprocess.TimeoutExpired, OSError)):
+            traceback.print_exc()
         log(f"FAILED: {err}")
         print(compose("logs", "--tail", "30", check=False)[-12000:], file=sys.stderr)
         compose("down", "-v", "--remove-orphans", check=False)
@@ -281,9 +284,6 @@ def arm64_phase(env: dict[str, str]) -> dict:
             "solve_s_per_iteration_amd64": round(native, 5), "iteration_s_sync": round(agent3["mean_iteration_s"], 5)}
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
 
 def fleet_phase() -> dict:
     """Returns what `dmpc fleet` did with the local engine as the Docker host of a 2-robot fleet."""
@@ -326,3 +326,7 @@ def fleet_phase() -> dict:
     return {"deployed": [{k: r[k] for k in ("agent", "container", "state", "health")} for r in rows],
             "image_loaded_from_tar": loaded, "run_finished": True,
             "healthy_after_run": all(r["health"] == "healthy" for r in after), "stopped": True}
+
+
+if __name__ == "__main__":
+    sys.exit(main())
