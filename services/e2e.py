@@ -130,21 +130,27 @@ def check_record(lines: list[dict], agents: int) -> dict:
         raise E2EError(f"run {start['run_id']} has no summary line")
     if len(steps) != start["steps"] or [s["t"] for s in steps] != list(range(start["steps"])):
         raise E2EError(f"run {start['run_id']}: {len(steps)} step lines, {start['steps']} planned")
-    gaps = [(s["t"], sorted(set(map(str, range(agents))) - set(s["agents"]))) for s in steps
-            if set(s["agents"]) != set(map(str, range(agents)))]
-    if gaps:
-        raise E2EError(f"run {start['run_id']}: steps without every agent's statistics, e.g. {gaps[:3]}")
+    # A realtime agent that overran a whole step skips it (the simulator applies its last input and lists it as
+    # missing): that is the channel's story, not a hole in the record. Statistics absent otherwise are lost.
+    everyone = set(map(str, range(agents)))
+    lost = [(s["t"], sorted(everyone - set(s["agents"]) - set(map(str, s["missing"])))) for s in steps]
+    lost = [gap for gap in lost if gap[1]]
+    if lost:
+        raise E2EError(f"run {start['run_id']}: steps without an agent's statistics, e.g. {lost[:3]}")
+    skipped = sum(len(everyone - set(s["agents"])) for s in steps)
+    if skipped > 0.02 * agents * len(steps):
+        raise E2EError(f"run {start['run_id']}: agents skipped {skipped} of {agents * len(steps)} agent-steps")
     per_agent = {}
     for i in map(str, range(agents)):
-        sent = steps[-1]["agents"][i]["sent"]
+        sent = max(s["agents"][i]["sent"] for s in steps if i in s["agents"])
         if sent <= 0:
             raise E2EError(f"run {start['run_id']}: agent {i} sent no plan")
-        iteration = [s["agents"][i]["iteration_s"] for s in steps]
+        iteration = [s["agents"][i]["iteration_s"] for s in steps if i in s["agents"]]
         # Own compute per iteration (propose + combine): in sync mode iteration_s also waits for the slowest peer.
-        solve = [s["agents"][i]["solve_s"] / start["iterations"] for s in steps]
+        solve = [s["agents"][i]["solve_s"] / start["iterations"] for s in steps if i in s["agents"]]
         per_agent[i] = {"sent": sent, "mean_iteration_s": sum(iteration) / len(iteration),
                         "mean_solve_s": sum(solve) / len(solve)}
-    return {"run_id": start["run_id"], "steps": len(steps), "agents": agents, "mode": start["mode"],
+    return {"run_id": start["run_id"], "steps": len(steps), "agents": agents, "mode": start["mode"], "skipped": skipped,
             "codec": start["codec"], "final_cost": summary["final_cost"], "info_received": summary["info_received"],
             "per_agent": per_agent}
 
@@ -192,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"run record: {realtime['steps']} steps, {AGENTS} agents, info received {realtime['info_received']:.3f}, "
             f"final value {realtime['final_cost']:.3g}")
         result.update(agents=realtime["agents"], steps=realtime["steps"], info_received=realtime["info_received"],
-                      final_cost=realtime["final_cost"])
+                      final_cost=realtime["final_cost"], skipped_agent_steps=realtime["skipped"])
 
         port = compose("port", "prometheus", "9090").strip().rsplit(":", 1)[-1]
         prometheus = f"http://127.0.0.1:{port}"

@@ -27,3 +27,36 @@ def test_compose_swarm_end_to_end():
     assert result["arm64"]["agent_3_plans_sent"] > 0
     assert result["images"]["dmpc-agent:local"] <= 450e6
     assert result["down_clean"]
+
+
+# check_record: the e2e's reading of a run record (pure; runs in `make test`).
+
+def _record(steps=50, drop=None, missing=None):
+    lines = [{"type": "start", "run_id": "r", "steps": steps, "mode": "realtime", "codec": "shred", "iterations": 3}]
+    for t in range(steps):
+        agents = {str(i): {"sent": 3 * (t + 1), "iteration_s": 0.01, "solve_s": 0.003} for i in range(4)}
+        if drop and t == drop[0]:
+            del agents[drop[1]]
+        lines.append({"type": "step", "t": t, "agents": agents, "missing": [int(drop[1])] if missing and t == drop[0] else []})
+    lines.append({"type": "summary", "final_cost": 1e-3, "info_received": 0.99})
+    return lines
+
+
+def test_check_record_reads_a_complete_run():
+    from services.e2e import check_record
+
+    run = check_record(_record(), 4)
+    assert run["steps"] == 50 and run["skipped"] == 0 and run["per_agent"]["3"]["sent"] == 150
+    assert run["per_agent"]["0"]["mean_solve_s"] == pytest.approx(0.001)
+
+
+def test_check_record_refuses_lost_statistics_but_counts_a_skipped_step():
+    from services.e2e import E2EError, check_record
+
+    with pytest.raises(E2EError, match="without an agent's statistics"):
+        check_record(_record(drop=(7, "2")), 4)
+    assert check_record(_record(drop=(7, "2"), missing=True), 4)["skipped"] == 1
+    lines = _record()
+    del lines[10]
+    with pytest.raises(E2EError, match="step lines"):
+        check_record(lines, 4)

@@ -50,3 +50,27 @@ def test_a_late_last_step_still_lands_in_its_own_run(tmp_path):
         summary = json.loads((tmp_path / run_id / "summary.json").read_text())
         assert summary["run_id"] == run_id and summary["steps"] == 3 and summary["reason"] == "finished"
     assert node.done == 2
+
+
+def test_agent_statistics_that_lag_a_few_steps_land_in_their_own_step(tmp_path):
+    from schemas.messages import AgentStats
+    from services.metrics.record import LAG_STEPS, RunRecord
+
+    def stats(agent, t):
+        return AgentStats(agent=agent, t=t, value_function=1.0, expected=1, in_time=1, late=0, stale=0, invalid=0,
+                          sent=3 * (t + 1), republished=0, iteration_s=0.01, solve_s=0.01, encode_s=0.0, decode_s=0.0,
+                          plan_bytes=40, sent_s=0.0)
+
+    record = RunRecord(tmp_path, _run("r-lag", "start"))
+    for t in range(3 + LAG_STEPS):
+        record.step(_step("r-lag", t))
+        record.agent_stats(stats(0, t))
+        if t >= LAG_STEPS - 1:  # agent 1's statistics come LAG_STEPS - 1 steps late
+            record.agent_stats(stats(1, t - LAG_STEPS + 1))
+    for t in range(4, 4 + LAG_STEPS - 1):
+        record.agent_stats(stats(1, t))
+    record.finish(None)
+    lines = [json.loads(line) for line in (tmp_path / "record.jsonl").read_text().splitlines()]
+    steps = [x for x in lines if x["type"] == "step"]
+    assert [s["t"] for s in steps] == list(range(3 + LAG_STEPS))
+    assert all(set(s["agents"]) == {"0", "1"} for s in steps)

@@ -11,6 +11,7 @@ summary.json). trajectory.csv has the header and number format of `dmpc simulate
 from __future__ import annotations
 
 import json
+from collections import deque
 from pathlib import Path
 from typing import IO
 
@@ -21,6 +22,11 @@ from dmpc.formation import DT_S
 from dmpc.scenarios import Scenario
 from schemas.messages import AgentStats, RunControl, StepRecord
 from services.runs import TRAJECTORY_HEADER, summary_dict
+
+# A step line is written once this many later steps have come: an agent's statistics that lag the
+# simulator's step record by up to this many steps (2 s at dt = 0.25 s, e.g. on a loaded machine) still
+# land in their own step's line.
+LAG_STEPS = 8
 
 
 class RunRecord:
@@ -39,7 +45,7 @@ class RunRecord:
         self.latest: dict[int, AgentStats] = {}  # agent -> newest statistics
         self.by_step: dict[int, dict[int, AgentStats]] = {}
         self.events: list[dict] = []
-        self.pending: StepRecord | None = None  # written when the next step comes (its agent stats may lag)
+        self.pending: deque[StepRecord] = deque()  # written LAG_STEPS steps later (their agent stats may lag)
         self._line({"type": "start", **start.model_dump(mode="json")})
 
     def _line(self, obj: dict) -> None:
@@ -53,9 +59,9 @@ class RunRecord:
         self.by_step.setdefault(stats.t, {})[stats.agent] = stats
 
     def step(self, record: StepRecord) -> None:
-        if self.pending is not None:
-            self._write_step(self.pending)
-        self.pending = record
+        self.pending.append(record)
+        while len(self.pending) > LAG_STEPS:
+            self._write_step(self.pending.popleft())
         self.steps.append(record)
         value = self.value_of(record)
         for i in range(self.agents):
@@ -82,9 +88,8 @@ class RunRecord:
 
     def finish(self, stop: RunControl | None) -> dict:
         """Writes the last step, the summary line and summary.json; returns the summary."""
-        if self.pending is not None:
-            self._write_step(self.pending)
-            self.pending = None
+        while self.pending:
+            self._write_step(self.pending.popleft())
         summary = self.summary(stop)
         self._line({"type": "summary", **summary})
         (self.folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
