@@ -3,9 +3,15 @@
     python -c "from schemas.codec import pack_bundle; print(len(pack_bundle('models/shred')))"
 
 A bundle is the manifest (JSON text) and the files it lists (encoder.onnx, decoder.onnx, or the
-.npy arrays of pca10) as raw bytes, packed with msgpack as [kind, name, manifest, {file: bytes}].
-No pickle. `unpack_bundle` validates everything before writing a byte: the message shape, file
-names (one safe path segment each), sizes, and every file's sha256 against the manifest.
+.npy arrays of pca10) as raw bytes, packed with msgpack as [kind, name, manifest, {file: bytes},
+signature]. No pickle. `unpack_bundle` validates everything before writing a byte: the message shape,
+file names (one safe path segment each), sizes, and every file's sha256 against the manifest.
+
+The sha256 table proves integrity, not origin: anyone who can answer the query can send a bundle with
+matching hashes. The signature is the swarm's Ed25519 signature of the manifest text (manifest.sig
+beside manifest.json, written by `dmpc secure sign-codecs` or the trainer); since the manifest lists
+every file's sha256, it covers the files too. `verify_manifest` checks it against the swarm's public
+key (codec-signing.pub of `dmpc secure init`).
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ class CodecBundle(BaseModel):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
     manifest: Annotated[str, Field(max_length=1024 * 1024)]  # manifest.json as text
     files: Annotated[dict[FileName, bytes], Field(max_length=MAX_FILES)]
+    signature: Annotated[bytes, Field(max_length=128)] = b""  # Ed25519 over the manifest text; b"": unsigned
 
     @model_validator(mode="after")
     def _matches_manifest(self) -> CodecBundle:
@@ -54,13 +61,55 @@ class CodecBundle(BaseModel):
 MODELS = (CodecBundle,)
 
 
+SIGNATURE_FILE = "manifest.sig"
+
+
 def pack_bundle(folder: Path | str) -> bytes:
-    """Returns the wire bytes of the bundle in `folder` (manifest.json and the files it lists)."""
+    """Returns the wire bytes of the bundle in `folder` (manifest.json, the files it lists, manifest.sig if any)."""
     folder = Path(folder)
     manifest = (folder / "manifest.json").read_text()
     listed = json.loads(manifest).get("files", {})
-    bundle = CodecBundle(name=folder.name, manifest=manifest, files={f: (folder / f).read_bytes() for f in listed})
-    return msgpack.packb([bundle.kind, bundle.name, bundle.manifest, bundle.files], use_bin_type=True)
+    sig = folder / SIGNATURE_FILE
+    bundle = CodecBundle(name=folder.name, manifest=manifest, files={f: (folder / f).read_bytes() for f in listed},
+                         signature=sig.read_bytes() if sig.exists() else b"")
+    return msgpack.packb([bundle.kind, bundle.name, bundle.manifest, bundle.files, bundle.signature], use_bin_type=True)
+
+
+def sign_manifest(manifest: str, private_key_pem: bytes) -> bytes:
+    """Returns the Ed25519 signature (64 bytes) of a manifest's text."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    from cryptography.hazmat.primitives.serialization import load_pem_private_key
+
+    key = load_pem_private_key(private_key_pem, password=None)
+    if not isinstance(key, Ed25519PrivateKey):
+        raise BundleError("the signing key is not an Ed25519 private key")
+    return key.sign(manifest.encode())
+
+
+def verify_manifest(manifest: str, signature: bytes, public_key_pem: bytes) -> None:
+    """Returns nothing when `signature` is the swarm's signature of `manifest`; raises BundleError otherwise."""
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+    from cryptography.hazmat.primitives.serialization import load_pem_public_key
+
+    if not signature:
+        raise BundleError("the bundle is not signed")
+    key = load_pem_public_key(public_key_pem)
+    if not isinstance(key, Ed25519PublicKey):
+        raise BundleError("the codec public key is not an Ed25519 public key")
+    try:
+        key.verify(signature, manifest.encode())
+    except InvalidSignature:
+        raise BundleError("the bundle's signature does not verify against the swarm's key") from None
+
+
+def sign_bundles(models: Path | str, private_key_pem: bytes) -> list[str]:
+    """Returns the names of the bundles under `models` after writing each one's manifest.sig."""
+    signed = []
+    for manifest in sorted(Path(models).glob("*/manifest.json")):
+        (manifest.parent / SIGNATURE_FILE).write_bytes(sign_manifest(manifest.read_text(), private_key_pem))
+        signed.append(manifest.parent.name)
+    return signed
 
 
 def decode_bundle(data: bytes) -> CodecBundle:
@@ -72,21 +121,27 @@ def decode_bundle(data: bytes) -> CodecBundle:
                                 max_array_len=8, max_bin_len=MAX_BUNDLE_BYTES, max_str_len=1024 * 1024)
     except Exception as err:  # msgpack raises several types for garbage
         raise BundleError(f"bundle reply is not msgpack ({type(err).__name__})") from None
-    if not isinstance(items, list) or len(items) != 4 or items[0] != "codec_bundle":
+    if not isinstance(items, list) or len(items) not in (4, 5) or items[0] != "codec_bundle":
         raise BundleError("bundle reply is not a codec_bundle message")
-    try:
-        return CodecBundle(kind=items[0], name=items[1], manifest=items[2], files=items[3])
+    try:  # 4 items: a codec server from before signatures (unsigned)
+        return CodecBundle(kind=items[0], name=items[1], manifest=items[2], files=items[3],
+                           signature=items[4] if len(items) == 5 else b"")
     except ValidationError as err:
         first = err.errors()[0]
         raise BundleError(f"invalid codec bundle: {first['msg']}") from None
 
 
-def unpack_bundle(data: bytes, folder: Path | str) -> dict:
-    """Returns the manifest after validating the bundle and writing its files into `folder`."""
+def unpack_bundle(data: bytes, folder: Path | str, public_key_pem: bytes | None = None) -> dict:
+    """Returns the manifest after validating the bundle (and, given the swarm's public key, its signature)
+    and writing its files into `folder`."""
     bundle = decode_bundle(data)
+    if public_key_pem is not None:
+        verify_manifest(bundle.manifest, bundle.signature, public_key_pem)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     for name, content in bundle.files.items():
         (folder / name).write_bytes(content)
     (folder / "manifest.json").write_text(bundle.manifest)
+    if bundle.signature:
+        (folder / SIGNATURE_FILE).write_bytes(bundle.signature)
     return json.loads(bundle.manifest)

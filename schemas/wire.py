@@ -1,10 +1,14 @@
-"""The compact binary encoding: msgpack, a message is the array [kind, field1, field2, ...] in field order.
+"""The compact binary encoding: msgpack, a message is the array [version, kind, field1, field2, ...] in field order.
 
     python -c "from schemas.wire import plan_message_size; print(plan_message_size('none', 40, '<f8'))"
 
 Arrays travel as msgpack ext type 1: ndim (uint8), shape (uint16 LE each), then float64 LE data.
 `decode` raises `WireError` and nothing else for every bad input: garbage bytes, a message of
 another kind, missing or extra fields, NaN or Inf, out-of-range values, oversized data. No pickle.
+`version` is SCHEMA_VERSION; a message of another version (or of a dmpc from before versions, whose
+array starts with its kind) raises `VersionError`, a WireError that names both versions, so that a
+receiver counts and drops it instead of decoding it as garbage. Raise SCHEMA_VERSION with any change
+of a message's fields.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pydantic import BaseModel, ValidationError
 
 from schemas.messages import MAX_AGENTS, MAX_HORIZON, Plan
 
+SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024
 ARRAY_EXT = 1
 _F64 = np.dtype("<f8")
@@ -27,6 +32,15 @@ M = TypeVar("M", bound=BaseModel)
 
 class WireError(ValueError):
     """A message could not be decoded or failed validation; receivers count it `invalid` and drop it."""
+
+
+class VersionError(WireError):
+    """A message of another schema version: `theirs` is its version (None: from before versions)."""
+
+    def __init__(self, theirs: int | None):
+        self.theirs = theirs
+        said = f"schema version {theirs}" if theirs is not None else "no schema version (a dmpc from before versions)"
+        super().__init__(f"message of {said}; this side speaks schema version {SCHEMA_VERSION}")
 
 
 def _default(obj):
@@ -55,7 +69,7 @@ def _ext_hook(code: int, data: bytes):
 def encode(message: BaseModel) -> bytes:
     """Returns the wire bytes of a message (validated when it was built)."""
     fields = [getattr(message, name) for name in type(message).model_fields]
-    return msgpack.packb(fields, default=_default, use_bin_type=True)
+    return msgpack.packb([SCHEMA_VERSION, *fields], default=_default, use_bin_type=True)
 
 
 def decode(data: bytes, model: type[M]) -> M:
@@ -72,6 +86,10 @@ def decode(data: bytes, model: type[M]) -> M:
     except Exception as err:  # msgpack raises several types for garbage; all mean the same here
         raise WireError(f"not msgpack: {type(err).__name__}: {err}") from None
     names = list(model.model_fields)
+    if isinstance(items, list) and items and items[0] != SCHEMA_VERSION:
+        first = items[0]
+        raise VersionError(first if isinstance(first, int) and not isinstance(first, bool) else None)
+    items = items[1:] if isinstance(items, list) else items
     if not isinstance(items, list) or len(items) != len(names):
         raise WireError(f"expected an array of {len(names)} fields for {model.__name__}")
     kind = model.model_fields["kind"].default

@@ -39,14 +39,16 @@ def loadable_codecs(models: Path | None = None) -> list:
     return sorted(out, key=lambda c: (c.name != "none", c.name))
 
 
-def latency_s(codec, horizon: int, endpoint: str, messages: int, gap_s: float) -> np.ndarray:
-    """Returns the end-to-end latency of `messages` plans (seconds), sender to receiver through the router."""
+def latency_s(codec, horizon: int, endpoint: str, messages: int, gap_s: float, swarm: str = "bench",
+              configs: tuple[zenoh.Config, zenoh.Config] | None = None) -> np.ndarray:
+    """Returns the end-to-end latency of `messages` plans (seconds), sender to receiver through the router
+    (`configs`: the sender's and receiver's Zenoh configs, e.g. with credentials; default plain clients)."""
     rng = np.random.default_rng(0)
     plans = rng.uniform(-1, 1, size=(messages, horizon, 2))
     dtype = np.dtype(codec.latent_dtype).newbyteorder("<")
     arrived: dict[int, float] = {}
     done = threading.Event()
-    key = keys.plan_key("bench", 1)
+    key = keys.plan_key(swarm, 1)
 
     def receive(sample) -> None:
         msg = wire.decode(sample.payload.to_bytes(), Plan)
@@ -57,8 +59,9 @@ def latency_s(codec, horizon: int, endpoint: str, messages: int, gap_s: float) -
             done.set()
 
     sent: dict[int, float] = {}
-    with zenoh.open(client_config(endpoint)) as tx, zenoh.open(client_config(endpoint)) as rx:
-        sub = rx.declare_subscriber(key, receive)
+    tx_conf, rx_conf = configs or (client_config(endpoint), client_config(endpoint))
+    with zenoh.open(tx_conf) as tx, zenoh.open(rx_conf) as rx:
+        sub = rx.declare_subscriber(keys.plan_key(swarm), receive)
         pub = tx.declare_publisher(key, express=True)
         time.sleep(0.5)  # let the subscription reach the router
         for k in range(messages):

@@ -29,6 +29,7 @@ SERVICE_COMMANDS = {
     "health": ("services.health", "main", "exit 0 when a service is up (container health checks)"),
     "dashboard": ("services.dashboard", "main", "check every Grafana dashboard query against a Prometheus"),
     "fleet": ("services.fleet", "main", "start, check and stop the agents of a fleet file on their Docker hosts (Pis)"),
+    "secure": ("services.secure", "main", "write the credentials of a secured swarm (CA, certificates, Zenoh configs)"),
     "swarm": ("services.swarm", "cli", "start a local multi-process swarm and run one scenario"),
     "reproduce": ("services.reproduce", "cli", "reproduce the paper's tables and figures"),
 }

@@ -1,7 +1,7 @@
 """A Zenoh router in a Python process: what `dmpc swarm` starts, and the router of the offline compose swarm.
 
     dmpc router --listen tcp/127.0.0.1:7447
-    dmpc router --config deploy/zenoh/router.json5        # any Zenoh option, from Zenoh's own config format
+    dmpc router --zenoh-config deploy/zenoh/router.json5   # any Zenoh option, from Zenoh's own config format
 
 Runs until SIGTERM or Ctrl-C. Multicast scouting is off unless --multicast-scouting is given or the
 config file turns it on. zenohd's plugins (REST, storage) do not exist in a Python router; a
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -19,14 +20,16 @@ from pathlib import Path
 
 import zenoh
 
+from services.settings import SettingsError, load_zenoh_config
+
 
 def router_config(config: Path | None, listen: list[str], multicast_scouting: bool) -> zenoh.Config:
     """Returns the router's Zenoh configuration: the file's (if any), in router mode, with the given listen endpoints."""
     if config is not None:
         try:
-            conf = zenoh.Config.from_file(str(config))
-        except Exception as err:  # zenoh raises ZError for a missing file and for bad JSON5 alike
-            raise SystemExit(f"dmpc router: cannot read Zenoh config {config}: {err}") from None
+            conf = load_zenoh_config(config)
+        except SettingsError as err:
+            raise SystemExit(f"dmpc router: {err}") from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
@@ -43,7 +46,10 @@ def router_config(config: Path | None, listen: list[str], multicast_scouting: bo
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc router`."""
     p = argparse.ArgumentParser(prog="dmpc router", description="Zenoh router for a swarm")
-    p.add_argument("--config", type=Path, default=None, help="Zenoh config file (JSON5), e.g. deploy/zenoh/router.json5")
+    env = os.environ.get("DMPC_ZENOH_CONFIG")
+    p.add_argument("--zenoh-config", "--config", dest="config", type=Path, default=Path(env) if env else None,
+                   help="Zenoh config file (JSON5), e.g. deploy/zenoh/router.json5 or the router.json5 of "
+                        "`dmpc secure init` (default DMPC_ZENOH_CONFIG)")
     p.add_argument("--listen", default="", help="endpoints, comma-separated (default: the file's, else tcp/127.0.0.1:7447)")
     p.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting")
     return p

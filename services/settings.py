@@ -18,6 +18,7 @@ import types
 import typing
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Annotated, Literal, TypeVar
 
 import zenoh
@@ -40,6 +41,8 @@ class ConnectionSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DMPC_", extra="forbid", frozen=True)
 
     swarm: str = Field("default", description="swarm name: keys live under dmpc/<swarm>/")
+    zenoh_config: Path | None = Field(None, description="Zenoh config file (JSON5): any Zenoh option, e.g. the TLS "
+                                      "credentials of `dmpc secure init`; the flags below override its values")
     mode: Literal["client", "peer", "router"] = Field("client", description="Zenoh session mode")
     connect: Endpoints = Field(default_factory=list, description="Zenoh endpoints to connect to, comma-separated")
     listen: Endpoints = Field(default_factory=list, description="Zenoh endpoints to listen on, comma-separated")
@@ -70,10 +73,27 @@ def client_config(endpoint: str) -> zenoh.Config:
     return conf
 
 
+def load_zenoh_config(path: Path) -> zenoh.Config:
+    """Returns the Zenoh configuration of a JSON5 file; raises SettingsError with one line for a bad file.
+
+    A relative `transport/auth/usrpwd/dictionary_file` is taken relative to the file's folder (the router
+    config of `dmpc secure init` names users.txt beside it)."""
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except zenoh.ZError as err:
+        first = str(err).splitlines()[0][:300]
+        raise SettingsError(f"Zenoh config {path}: {first}") from None
+    users = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+    if users and not Path(users).is_absolute():
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(path).resolve().parent / users)))
+    return conf
+
+
 def zenoh_config(settings: ConnectionSettings) -> zenoh.Config:
-    """Returns the Zenoh configuration of these settings."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(settings.mode))
+    """Returns the Zenoh configuration of these settings: the --zenoh-config file's, with the flags given on top."""
+    conf = load_zenoh_config(settings.zenoh_config) if settings.zenoh_config else zenoh.Config()
+    if settings.zenoh_config is None or "mode" in settings.model_fields_set:
+        conf.insert_json5("mode", json.dumps(settings.mode))
     if settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
     if settings.listen:
@@ -133,6 +153,21 @@ def parse_settings(model: type[S], argv: list[str] | None, prog: str) -> S:
         raise SettingsError(f"{prog}: {where}: {first['msg']}") from None
 
 
+_versions_reported: set[tuple[str, int | None]] = set()
+
+
+def log_dropped(log: logging.Logger, what: str, err: Exception) -> None:
+    """Returns nothing; logs a dropped message: once per sender version at WARNING when it is of another schema
+    version (both versions named), else at DEBUG (hostile or broken traffic must not flood the log)."""
+    from schemas.wire import VersionError
+
+    if isinstance(err, VersionError) and (what, err.theirs) not in _versions_reported:
+        _versions_reported.add((what, err.theirs))
+        log.warning("dropped a %s message: %s (further ones are counted, not logged)", what, err)
+    else:
+        log.debug("dropped a malformed %s message: %s", what, err)
+
+
 def setup_logging(settings: ConnectionSettings, name: str) -> logging.Logger:
     """Returns the service logger, configured once on stderr, after logging the settings once."""
     logging.basicConfig(level=settings.log_level.upper(), stream=sys.stderr,
@@ -151,6 +186,9 @@ def service_session(settings: ConnectionSettings, name: str) -> Iterator[tuple[z
         from prometheus_client import start_http_server
 
         start_http_server(settings.metrics_port, addr=settings.metrics_host)
+    if settings.zenoh_config is None:
+        log.warning("insecure Zenoh session (no --zenoh-config: plain TCP, no authentication); fine on loopback, "
+                    "not on a LAN: see `dmpc secure init`")
     with zenoh.open(zenoh_config(settings)) as session:
         yield session, log
 
@@ -164,5 +202,8 @@ def run_cli(model: type[S], main, argv: list[str] | None, prog: str) -> int:
         return 2
     try:
         return int(main(settings) or 0)
+    except SettingsError as err:  # found only when the service starts, e.g. a bad --zenoh-config file
+        print(str(err), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130

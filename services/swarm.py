@@ -91,6 +91,7 @@ class SwarmOptions:
     sync_timeout_s: float = 10.0
     log_level: str = "info"
     start_timeout_s: float = 120.0
+    secure: Path | None = None  # credentials of `dmpc secure init` (its swarm name and N are used)
 
 
 class Swarm:
@@ -101,6 +102,12 @@ class Swarm:
         self.out = Path(options.out)
         self.router_port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
+        if options.secure is not None:  # TLS with client certificates, passwords and the access-control policy
+            meta = json.loads((Path(options.secure) / "swarm.json").read_text())
+            if meta["agents"] < options.agents:
+                raise ValueError(f"{options.secure} has credentials for {meta['agents']} agents, not {options.agents}")
+            options.swarm = meta["swarm"]
+            self.endpoint = f"tls/localhost:{self.router_port}"  # the router certificate names localhost
         n = options.agents
         self.agent_ports = [free_port() if options.metrics else 0 for _ in range(n)]
         self.metrics_port = free_port() if options.metrics else 0
@@ -109,9 +116,22 @@ class Swarm:
         self.run_id = options.swarm
         self.started = 0.0
 
-    def connection(self) -> list[str]:
+    def connection(self, name: str) -> list[str]:
+        """Returns the Zenoh and logging flags of service `name` (with its credentials when secured)."""
+        secure = self.options.secure
+        creds = ["--zenoh-config", str(Path(secure).resolve() / "clients" / f"{name}.json5")] if secure else []
         return ["--swarm", self.options.swarm, "--connect", self.endpoint, "--no-multicast-scouting",
-                "--log-level", self.options.log_level]
+                "--log-level", self.options.log_level, *creds]
+
+    def client_config(self, name: str = "launcher"):
+        """Returns a Zenoh client config of this swarm's router (with `name`'s credentials when secured)."""
+        from services.settings import client_config, load_zenoh_config
+
+        if self.options.secure is None:
+            return client_config(self.endpoint)
+        conf = load_zenoh_config(Path(self.options.secure) / "clients" / f"{name}.json5")
+        conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
+        return conf
 
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
         env = dict(os.environ)
@@ -131,11 +151,15 @@ class Swarm:
         o = self.options
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.started = time.monotonic()
-        self._spawn("router", ["-m", "services.router", "--listen", self.endpoint])
+        if o.secure is not None:
+            self._spawn("router", ["-m", "services.router", "--zenoh-config", str(Path(o.secure).resolve() / "router.json5"),
+                                   "--listen", f"tls/127.0.0.1:{self.router_port}"])
+        else:
+            self._spawn("router", ["-m", "services.router", "--listen", self.endpoint])
         if not wait_for_port(self.router_port, 15.0):
             self.stop()
             raise RuntimeError(f"router did not listen on {self.endpoint}; see {self.out}/logs/router.log")
-        self._spawn("metrics", ["-m", "services.metrics", *self.connection(), "--out", str(self.out.resolve()),
+        self._spawn("metrics", ["-m", "services.metrics", *self.connection("metrics"), "--out", str(self.out.resolve()),
                                 "--flat", "--runs", "1", "--metrics-port", str(self.metrics_port),
                                 "--metrics-host", "127.0.0.1"])
         agent_flags = ["--agents", str(o.agents), "--horizon", str(o.horizon), "--codec", o.codec,
@@ -146,9 +170,9 @@ class Swarm:
         if o.models:
             agent_flags += ["--models", str(Path(o.models).resolve())]
         for i in range(o.agents):
-            self._spawn(f"agent-{i}", ["-m", "services.agent", *self.connection(), "--agent-id", str(i),
+            self._spawn(f"agent-{i}", ["-m", "services.agent", *self.connection(f"agent-{i}"), "--agent-id", str(i),
                                        "--metrics-port", str(self.agent_ports[i]), *agent_flags])
-        self._spawn("simulator", ["-m", "services.simulator", *self.connection(), "--agents", str(o.agents),
+        self._spawn("simulator", ["-m", "services.simulator", *self.connection("simulator"), "--agents", str(o.agents),
                                   "--horizon", str(o.horizon), "--iterations", str(o.iterations),
                                   "--duration-s", str(o.duration_s), "--seed", str(o.seed), "--plant", o.plant,
                                   "--codec", o.codec, "--timing", o.mode, "--run-id", self.run_id,
@@ -220,12 +244,8 @@ class _ProgressWatcher:
     def __init__(self, swarm: Swarm, on_step):
         import zenoh
 
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([swarm.endpoint]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
         steps = run_steps(swarm.options.duration_s)
-        self.session = zenoh.open(conf)
+        self.session = zenoh.open(swarm.client_config("launcher"))
 
         def show(sample) -> None:
             try:
@@ -254,7 +274,8 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
                         duration_s=args.duration, codec=args.codec, seed=args.seed, plant=args.plant,
                         policy=args.policy, direction=args.direction, combination=args.combination,
                         models=args.models, mode=args.mode, out=out, metrics=not args.no_metrics,
-                        sync_timeout_s=args.sync_timeout, log_level=args.log_level)
+                        sync_timeout_s=args.sync_timeout, log_level=args.log_level,
+                        secure=Path(args.secure) if args.secure else None)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -272,6 +293,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sync-timeout", type=float, default=10.0, help="sync mode: longest wait for a plan, seconds")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
                    help="log level of the services (their logs go to <out>/logs/)")
+    p.add_argument("--secure", default=None, metavar="DIR",
+                   help="credentials of `dmpc secure init` (TLS, passwords, access control; its swarm name and N). "
+                        "Without it the bus is plain TCP on loopback, and the launcher says so")
     return p
 
 
@@ -287,12 +311,19 @@ def cli(argv: list[str] | None = None) -> int:
         print(str(err), file=sys.stderr)
         return 2
     progress = Progress(f"swarm N={options.agents} {options.codec} {options.mode}", enabled=not args.quiet)
-    swarm = Swarm(options)
+    try:
+        swarm = Swarm(options)
+    except (OSError, ValueError, KeyError) as err:  # unreadable or unfitting --secure credentials
+        print(f"dmpc swarm: --secure {options.secure}: {err}", file=sys.stderr)
+        return 2
     try:
         swarm.start()
         if not args.quiet:
             print(f"swarm {options.swarm}: router {swarm.endpoint}, metrics :{swarm.metrics_port}, "
                   f"agents {swarm.agent_ports}, logs {options.out}/logs", file=sys.stderr)
+        if options.secure is None:
+            print("dmpc swarm: INSECURE bus (plain TCP on loopback, no authentication): for experiments on this "
+                  "machine only; --secure DIR uses the credentials of `dmpc secure init`", file=sys.stderr)
         summary = swarm.wait(on_step=progress)
     except KeyboardInterrupt:
         print("\ndmpc swarm: interrupted; stopping", file=sys.stderr)

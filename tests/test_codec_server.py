@@ -59,7 +59,7 @@ def test_bundle_round_trip_and_validation(models, tmp_path):
     manifest = unpack_bundle(data, tmp_path / "shred")
     assert manifest["name"] == "shred"
     assert (tmp_path / "shred" / "decoder.onnx").read_bytes() == (models / "shred" / "decoder.onnx").read_bytes()
-    kind, name, text, files = msgpack.unpackb(data, raw=False)
+    kind, name, text, files, _signature = msgpack.unpackb(data, raw=False)
     files["decoder.onnx"] = files["decoder.onnx"][:-1] + b"\x00"
     with pytest.raises(BundleError, match="sha256"):
         decode_bundle(msgpack.packb([kind, name, text, files], use_bin_type=True))
@@ -100,3 +100,77 @@ def test_queryable_serves_bundles_to_a_second_session(models, tmp_path):
         stop.set()
         server.join(timeout=10)
     assert not server.is_alive()
+
+
+# --- signed bundles ---------------------------------------------------------------------------
+
+def _keypair(tmp_path, name):
+    from services.secure import init
+
+    init("codectest", 2, tmp_path / name, ["tls/localhost:7447"], days=1)
+    return (tmp_path / name / "codec-signing.key").read_bytes(), (tmp_path / name / "codec-signing.pub").read_bytes()
+
+
+def test_a_signed_bundle_verifies_and_a_forged_or_unsigned_one_does_not(models, tmp_path):
+    import shutil
+
+    from schemas.codec import sign_bundles, verify_manifest
+
+    private, public = _keypair(tmp_path, "swarm")
+    other_private, _ = _keypair(tmp_path, "attacker")
+    signed = tmp_path / "signed"
+    shutil.copytree(models, signed)
+    assert sign_bundles(signed, private) == ["pca10", "shred"]
+    unpack_bundle(pack_bundle(signed / "shred"), tmp_path / "ok", public)  # served with its signature
+    assert (tmp_path / "ok" / "manifest.sig").exists()
+    with pytest.raises(BundleError, match="not signed"):
+        unpack_bundle(pack_bundle(models / "shred"), tmp_path / "unsigned", public)
+    forged = tmp_path / "forged"
+    shutil.copytree(models, forged)
+    sign_bundles(forged, other_private)
+    with pytest.raises(BundleError, match="does not verify"):
+        unpack_bundle(pack_bundle(forged / "shred"), tmp_path / "x", public)
+    text = (signed / "shred" / "manifest.json").read_text()
+    with pytest.raises(BundleError, match="does not verify"):  # one changed byte of the manifest
+        verify_manifest(text.replace('"shred"', '"shreD"', 1), (signed / "shred" / "manifest.sig").read_bytes(), public)
+    assert not (tmp_path / "unsigned").exists() and not (tmp_path / "x").exists()  # nothing written when refused
+
+
+def test_an_agent_refuses_a_forged_served_bundle_and_counts_it(models, tmp_path):
+    import logging
+    import shutil
+
+    from schemas.codec import sign_bundles
+    from services.agent import telemetry as tm
+    from services.agent.config import AgentConfig
+    from services.agent.main import CodecRefused, load_codec
+
+    private, public = _keypair(tmp_path, "swarm")
+    other_private, _ = _keypair(tmp_path, "attacker")
+    (tmp_path / "codec.pub").write_bytes(public)
+    served, local = tmp_path / "served", tmp_path / "local"
+    shutil.copytree(models, served)
+    shutil.copytree(models, local)
+    sign_bundles(served, other_private)  # the codec server answers with a bundle the swarm did not sign
+    port = _free_port()
+    stop = threading.Event()
+    server = threading.Thread(target=serve_main, args=(ServeConfig(
+        swarm="signtest", mode="peer", listen=[f"tcp/127.0.0.1:{port}"], no_multicast_scouting=True, models=served,
+        log_level="error"), stop), daemon=True)
+    server.start()
+    agent = AgentConfig(swarm="signtest", agent_id=0, agents=2, codec="shred", models=local,
+                        codec_public_key=tmp_path / "codec.pub", codec_query_timeout_s=2.0)
+    refused = tm.CODEC_BUNDLES_REFUSED.labels("signtest", "shred", "0", "served")
+    try:
+        with zenoh.open(_client(port)) as session:
+            time.sleep(0.5)
+            before = refused._value.get()
+            with pytest.raises(CodecRefused, match="local bundle"):  # and the local one is unsigned
+                load_codec(agent, session, logging.getLogger("test"))
+            assert refused._value.get() == before + 1
+            sign_bundles(local, private)
+            codec = load_codec(agent, session, logging.getLogger("test"))  # refused served, signed local
+            assert codec.name == "shred" and refused._value.get() == before + 2
+    finally:
+        stop.set()
+        server.join(timeout=10)

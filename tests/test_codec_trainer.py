@@ -154,8 +154,9 @@ def test_cli_bad_input_is_one_line_and_exit_2(capsys):
     assert trainer_main.train_cli(["fly"]) == 2
     assert trainer_main.train_cli(["build", "--codecs", "shred,gpt"]) == 2
     assert trainer_main.codecs_cli(["--colour"]) == 2
+    assert trainer_main.train_cli(["build", "--quick", "--signing-key", "/nonexistent/codec-signing.key"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and all("Traceback" not in line for line in err)
+    assert len(err) == 4 and all("Traceback" not in line for line in err) and "signing-key" in err[-1]
 
 
 def test_codecs_cli_lists_json(capsys, tmp_path):

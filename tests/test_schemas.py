@@ -62,12 +62,14 @@ def test_arrays_travel_as_raw_little_endian_bytes():
     poses = np.array([[1.0, 2.0, 3.0]])
     data = wire.encode(State(run_id="r", t=0, time_s=0.0, poses=poses, sent_s=0.0))
     items = msgpack.unpackb(data, ext_hook=lambda code, body: (code, body))
-    code, body = items[4]
+    assert items[0] == wire.SCHEMA_VERSION and items[1] == "state"
+    code, body = items[5]
     assert code == wire.ARRAY_EXT and body.endswith(poses.astype("<f8").tobytes())
 
 
-def _raw(items) -> bytes:
-    return msgpack.packb(items, use_bin_type=True)
+def _raw(items, version=wire.SCHEMA_VERSION) -> bytes:
+    """Returns hand-made wire bytes: a list gets the schema version in front, as encode() does."""
+    return msgpack.packb([version, *items] if isinstance(items, list) else items, use_bin_type=True)
 
 
 BAD = {
@@ -93,6 +95,16 @@ BAD = {
 def test_bad_plans_raise_wire_error_only(name):
     with pytest.raises(wire.WireError):
         wire.decode(BAD[name], Plan)
+
+
+def test_a_message_of_another_schema_version_is_refused_naming_both_versions():
+    good = ["plan", 1, 7, 2, "none", b"", False, 1.0]
+    assert wire.decode(_raw(good), Plan).agent == 1
+    with pytest.raises(wire.VersionError, match=f"schema version 2; this side speaks schema version {wire.SCHEMA_VERSION}"):
+        wire.decode(_raw(good, version=2), Plan)
+    with pytest.raises(wire.VersionError, match="before versions") as err:  # a dmpc from before versions
+        wire.decode(msgpack.packb(good, use_bin_type=True), Plan)
+    assert err.value.theirs is None and isinstance(err.value, wire.WireError)
 
 
 def _state_with(array_ext: bytes) -> bytes:

@@ -142,7 +142,9 @@ def _wait_for_step(session, swarm: Swarm, step: int, timeout_s: float = 120.0) -
 def _hostile_plans(t: int, replay: bytes | None) -> list[tuple[int, bytes]]:
     """Returns (key agent, bytes) pairs: each a different way to be wrong."""
     good = dict(t=t, p=0, codec="none", republish=False, sent_s=time.time())
-    raw = msgpack.packb
+    def raw(items, version=wire.SCHEMA_VERSION):
+        return msgpack.packb([version, *items])
+
     out = [
         (1, b"\x93\xff garbage \x00"),
         (1, wire.encode(Input(agent=1, t=t, u=[0, 0], value_function=0.0, sent_s=0.0))),  # wrong schema
@@ -153,6 +155,7 @@ def _hostile_plans(t: int, replay: bytes | None) -> list[tuple[int, bytes]]:
         (1, raw(["plan", 1, t, 0, "none", b"\x00" * 100_000, False, 1.0])),  # oversized message
         (1, raw(["plan", 1, t, 0, "none", b"\x00" * 3000, False, 1.0])),  # oversized payload
         (1, wire.encode(Plan(agent=1, payload=np.zeros(7).tobytes(), **good))),  # wrong latent size
+        (1, raw(["plan", 1, t, 0, "none", np.zeros(40).tobytes(), False, 1.0], version=99)),  # another schema version
     ]
     if replay:
         out.append((0, replay))  # an old iteration of agent 0, again
@@ -165,8 +168,8 @@ def _hostile_states() -> list[bytes]:
     return [
         b"\x00\x01 not a state",
         wire.encode(Plan(agent=0, t=0, p=0, codec="none", payload=b"", sent_s=0.0)),
-        msgpack.packb(["state", "x", 0, 0.0, nan_poses, 0.0]),
-        msgpack.packb(["state", "x", 0, 0.0, b"\x00" * 70_000, 0.0]),
+        msgpack.packb([wire.SCHEMA_VERSION, "state", "x", 0, 0.0, nan_poses, 0.0]),
+        msgpack.packb([wire.SCHEMA_VERSION, "state", "x", 0, 0.0, b"\x00" * 70_000, 0.0]),
     ]
 
 
@@ -192,10 +195,13 @@ def test_hostile_traffic_is_counted_and_dropped(tmp_path):
     assert summary["reason"] == "finished" and summary["steps"] == 32 and summary["lost_agents"] == []
     assert all(code == 0 for name, code in summary["exit_codes"].items() if name != "router")
     invalid, stale = summary["invalid_per_agent"], summary["stale_per_agent"]
-    # plan/1 is read by agents 0 and 2 (agent 1 ignores its own key); 9 kinds of bad plan per round.
-    assert invalid[0] >= 9 * rounds and invalid[2] >= 9 * rounds
+    # plan/1 is read by agents 0 and 2 (agent 1 ignores its own key); 10 kinds of bad plan per round.
+    assert invalid[0] >= 10 * rounds and invalid[2] >= 10 * rounds
     assert stale[1] >= rounds and stale[2] >= rounds  # the replayed plan of agent 0
     assert all(n >= 4 * rounds for n in summary["invalid_other_per_agent"])  # bad states
+    log = (tmp_path / "hostile" / "logs" / "agent-0.log").read_text()
+    said = [line for line in log.splitlines() if "schema version 99" in line]
+    assert len(said) == 1 and f"speaks schema version {wire.SCHEMA_VERSION}" in said[0]  # once, naming both
 
 
 @pytest.mark.parametrize("mode, duration_s, kill_at", [("realtime", 6.0, 8), ("sync", 60.0, 40)])

@@ -22,6 +22,8 @@ class AgentConfig(ConnectionSettings):
     codec: str = Field("none", description="codec name; fetched from dmpc/<swarm>/codec/<name>, else models/")
     models: Path | None = Field(None, description="local folder of codec bundles (default: the shipped models/)")
     codec_query_timeout_s: float = Field(2.0, ge=0, description="how long to wait for the codec queryable (0: skip)")
+    codec_public_key: Path | None = Field(
+        None, description="the swarm's codec-signing.pub (dmpc secure init): refuse every codec bundle it did not sign")
     policy: Literal["sender-exact", "consistent"] | None = Field(
         None, description="own candidate exact or as reconstructed (default: the codec's)")
     direction: Literal["newton", "gradient"] = Field("newton", description="descent direction on the own block")

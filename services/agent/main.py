@@ -30,13 +30,14 @@ import zenoh
 from dmpc.agent import Agent, SolverConfig
 from dmpc.codec import Codec, CodecError, make_codec
 from dmpc.formation import InputBox
+from dmpc.onnx_codec import default_models_dir
 from dmpc.problem import FormationProblem
 from schemas import keys, wire
 from schemas.messages import AgentStats, Input, Plan, RunControl, State
 from services.agent import telemetry as tm
 from services.agent.config import AgentConfig
 from services.agent.inbox import OUTCOMES, Inbox
-from services.settings import run_cli, service_session
+from services.settings import log_dropped, run_cli, service_session
 
 BOX_SLACK = 2.0  # a decoded plan beyond twice the input box is hostile, not a codec error
 MAX_RUN_QUERIES = 100  # states of unknown runs we ask the simulator about (bounded: states can be forged)
@@ -53,35 +54,56 @@ class StepTimes:
     decode_s: float = 0.0
 
 
+class CodecRefused(Exception):
+    """No codec bundle signed by the swarm's key: the agent cannot run (exit code 2)."""
+
+
 def load_codec(config: AgentConfig, session: zenoh.Session, log) -> Codec:
-    """Returns the codec: the bundle from dmpc/<swarm>/codec/<name> if served, else the local models/."""
+    """Returns the codec: the bundle from dmpc/<swarm>/codec/<name> if served, else the local models/.
+
+    With --codec-public-key, a bundle (served or local) must carry the swarm's signature of its manifest;
+    a refused one is counted (dmpc_codec_bundles_refused_total) and logged, and with none left CodecRefused."""
+    from schemas.codec import SIGNATURE_FILE, BundleError, verify_manifest
+
     local = Path(config.models) if config.models else None
+    public_key = config.codec_public_key.read_bytes() if config.codec_public_key else None
+    ids = (config.swarm, config.codec, str(config.agent_id))
     if config.codec != "none" and config.codec_query_timeout_s > 0:
         try:
-            fetched = _fetch_codec(config, session)
+            fetched = _fetch_codec(config, session, public_key)
             if fetched is not None:
-                log.info("codec %s fetched from %s", config.codec, keys.codec_key(config.swarm, config.codec))
+                log.info("codec %s fetched from %s%s", config.codec, keys.codec_key(config.swarm, config.codec),
+                         ", signature verified" if public_key else "")
                 return fetched
+        except BundleError as err:
+            tm.CODEC_BUNDLES_REFUSED.labels(*ids, "served").inc()
+            log.warning("codec %s from the queryable refused (%s); trying local models", config.codec, err)
         except (CodecError, ImportError, ValueError, OSError) as err:
             log.warning("codec %s from the queryable unusable (%s); using local models", config.codec, err)
+    folder = (local or default_models_dir()) / config.codec
+    if public_key is not None and (folder / "manifest.json").exists():  # a learned codec's files: check them
+        sig = folder / SIGNATURE_FILE
+        try:
+            verify_manifest((folder / "manifest.json").read_text(), sig.read_bytes() if sig.exists() else b"", public_key)
+        except BundleError as err:
+            tm.CODEC_BUNDLES_REFUSED.labels(*ids, "local").inc()
+            raise CodecRefused(f"codec {config.codec}: local bundle {folder} refused ({err}); sign it with "
+                               "`dmpc secure sign-codecs` or serve a signed one") from None
+    elif public_key is None and (folder / "manifest.json").exists():
+        log.warning("codec %s: bundle signatures not checked (no --codec-public-key)", config.codec)
     return make_codec(config.codec, InputBox(), local)
 
 
-def _fetch_codec(config: AgentConfig, session: zenoh.Session) -> Codec | None:
-    # The reply format belongs to schemas/codec.py (the codecs issue). Contract used here:
-    # `unpack_bundle(reply_bytes, folder)` validates the reply and writes the bundle's files into
-    # `folder` (= <tmp>/<name>/), which make_codec then loads like a shipped models/<name>/.
-    from schemas import codec as codec_schema
+def _fetch_codec(config: AgentConfig, session: zenoh.Session, public_key: bytes | None) -> Codec | None:
+    """Returns the codec of the first bundle the codec server answers with (verified, given the key), or None."""
+    from schemas.codec import unpack_bundle
 
-    unpack = getattr(codec_schema, "unpack_bundle", None)
-    if unpack is None:
-        return None
     for reply in session.get(keys.codec_key(config.swarm, config.codec), timeout=config.codec_query_timeout_s):
         if reply.ok is None:
             continue
         root = Path(tempfile.mkdtemp(prefix="dmpc-codec-"))
         (root / config.codec).mkdir()
-        unpack(reply.ok.payload.to_bytes(), root / config.codec)
+        unpack_bundle(reply.ok.payload.to_bytes(), root / config.codec, public_key)
         return make_codec(config.codec, InputBox(), root)
     return None
 
@@ -140,7 +162,7 @@ class AgentNode:
             if msg.codec != self.codec.name:
                 raise wire.WireError(f"codec {msg.codec!r}, expected {self.codec.name!r}")
         except wire.WireError as err:
-            self._queue(("invalid", peer, str(err)))
+            self._queue(("invalid", peer, err))
             return
         self._queue(("plan", msg))
 
@@ -148,13 +170,13 @@ class AgentNode:
         try:
             self._queue(("state", wire.decode(sample.payload.to_bytes(), State)))
         except wire.WireError as err:
-            self._queue(("bad", "state", str(err)))
+            self._queue(("bad", "state", err))
 
     def _on_run(self, sample: zenoh.Sample) -> None:
         try:
             self._queue(("run", wire.decode(sample.payload.to_bytes(), RunControl)))
         except wire.WireError as err:
-            self._queue(("bad", "run", str(err)))
+            self._queue(("bad", "run", err))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         role_id = keys.alive_of(str(sample.key_expr))
@@ -178,7 +200,7 @@ class AgentNode:
         elif kind == "invalid":
             label = self._peer_label(event[1])
             self.inbox.invalid(event[1] if label != "unknown" else label)
-            self.log.debug("invalid plan: %s", event[2])
+            log_dropped(self.log, "plan", event[2])
         elif kind == "alive":
             (self.alive.add if event[2] else self.alive.discard)(event[1])
         elif kind == "state":
@@ -193,7 +215,7 @@ class AgentNode:
         elif kind == "bad":
             tm.INVALID_MESSAGES.labels(*self.ids, event[1]).inc()
             self.invalid_other += 1
-            self.log.debug("dropped a malformed %s message: %s", event[1], event[2])
+            log_dropped(self.log, event[1], event[2])
 
     def _ask_run(self, run_id: str) -> None:
         # A state of a run we never heard of: we joined late (or restarted); the simulator answers on `run`.
@@ -440,7 +462,7 @@ def main(config: AgentConfig) -> int:
     with service_session(config, f"agent-{config.agent_id}") as (session, log):
         try:
             codec = load_codec(config, session, log)
-        except CodecError as err:
+        except (CodecError, CodecRefused, OSError) as err:  # OSError: an unreadable --codec-public-key
             log.error("%s", err)
             return 2
         if not codec.supports(config.horizon):

@@ -33,6 +33,8 @@ VALUE_FUNCTION = Gauge("dmpc_value_function", "Value function J at the last iter
 INVALID_MESSAGES = Counter("dmpc_invalid_messages_total", "Malformed state or run messages dropped",
                            [*IDS, "key"])
 ITERATION_BUDGET_SECONDS = Gauge("dmpc_iteration_budget_seconds", "Wall time one iteration may take: dt / p_bar of the run", IDS)
+CODEC_BUNDLES_REFUSED = Counter("dmpc_codec_bundles_refused_total",
+                                "Codec bundles refused: unsigned, or not signed by the swarm's key", [*IDS, "source"])
 TIME_STEP = Gauge("dmpc_time_step", "Current time step t", IDS)
 
 

@@ -160,6 +160,8 @@ def train_cli(argv: list[str]) -> int:
         s.add_argument("--search-seconds", type=float, default=None, help="Optuna time box per codec")
         s.add_argument("--train-seconds", type=float, default=None, help="final training time box per codec")
         s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
+        s.add_argument("--signing-key", type=Path, default=None,
+                       help="codec-signing.key of `dmpc secure init`: sign every exported bundle (manifest.sig)")
     r = sub.add_parser("record", help="only record the training data")
     r.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main)
     r.add_argument("--out", default="build/codec_trainer/plans.npz")
@@ -171,6 +173,8 @@ def train_cli(argv: list[str]) -> int:
             record(RecordConfig(scenarios_main=args.scenarios), Path(args.out))
             return 0
         config = _build_config(args)
+        if args.signing_key is not None and not args.signing_key.is_file():
+            raise _UsageError(f"dmpc train: --signing-key {args.signing_key}: no such file")
     except ValidationError as err:
         first = err.errors()[0]
         print(f"dmpc train: {'.'.join(map(str, first['loc'])) or 'settings'}: {first['msg']}", file=sys.stderr)
@@ -189,6 +193,11 @@ def train_cli(argv: list[str]) -> int:
             return 2
         plans, fp, _ = load(path)
         export_all(config, plans, fp, [1.0, 1.0])
+    if args.signing_key is not None:
+        from schemas.codec import sign_bundles
+
+        signed = sign_bundles(config.out, args.signing_key.read_bytes())
+        print(f"dmpc train: signed {', '.join(signed)} in {config.out}", file=sys.stderr)
     return 0
 
 

@@ -23,7 +23,7 @@ from schemas import keys, wire
 from schemas.messages import AgentStats, RunControl, StepRecord
 from services.metrics.config import MetricsConfig
 from services.metrics.record import RunRecord
-from services.settings import run_cli, service_session
+from services.settings import log_dropped, run_cli, service_session
 
 STATS_GRACE_S = 1.0  # after the stop message, wait this long for the agents' last statistics
 
@@ -71,8 +71,9 @@ class MetricsNode:
     def _on_run(self, sample: zenoh.Sample) -> None:
         try:
             self.events.put(("run", wire.decode(sample.payload.to_bytes(), RunControl)))
-        except wire.WireError:
+        except wire.WireError as err:
             SWARM_INVALID.labels(*self.ids, "run").inc()
+            log_dropped(self.log, "run", err)
 
     def _on_stats(self, sample: zenoh.Sample) -> None:
         who = keys.last_segment(str(sample.key_expr))
@@ -84,8 +85,9 @@ class MetricsNode:
             if str(msg.agent) != who:
                 raise wire.WireError(f"agent id {msg.agent} does not match key {sample.key_expr}")
             self.events.put(("stats", msg))
-        except wire.WireError:
+        except wire.WireError as err:
             SWARM_INVALID.labels(*self.ids, "stats").inc()
+            log_dropped(self.log, "stats", err)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         ident = keys.last_segment(str(sample.key_expr))

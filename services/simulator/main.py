@@ -29,7 +29,7 @@ from dmpc.plant import make_plant
 from dmpc.scenarios import test_scenario
 from schemas import keys, wire
 from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
-from services.settings import run_cli, service_session
+from services.settings import log_dropped, run_cli, service_session
 from services.simulator.config import SimulatorConfig
 
 RESEND_S = 2.0
@@ -71,7 +71,7 @@ class SimulatorNode:
             if msg.agent != keys.agent_of(str(sample.key_expr)) or msg.agent >= self.config.agents:
                 raise wire.WireError(f"agent id {msg.agent} does not fit key {sample.key_expr}")
         except wire.WireError as err:
-            self.events.put(("bad", str(err)))
+            self.events.put(("bad", err))
             return
         self.events.put(("input", msg))
 
@@ -102,7 +102,7 @@ class SimulatorNode:
                 return event
             if event[0] == "bad":
                 self.invalid_inputs += 1
-                self.log.debug("dropped a malformed input: %s", event[1])
+                log_dropped(self.log, "input", event[1])
                 continue
             return event
         return None

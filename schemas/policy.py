@@ -1,0 +1,110 @@
+"""The swarm's Zenoh access-control policy: least privilege, default deny, derived from the key layout (keys.py).
+
+    python -c "import json; from schemas.policy import access_control; print(json.dumps(access_control('lab', 4), indent=1))"
+
+Each service is one subject, matched by its TLS certificate's common name AND its user name (both are
+the service name: `agent-0`, `simulator`, ...), so a stolen password without the key, or a key
+without the password, is nothing. What each may do, in Zenoh's terms (flows are the router's view:
+`ingress` = from that client, `egress` = to it):
+
+| service | puts | subscribes to | queries | answers | liveliness |
+|---|---|---|---|---|---|
+| agent-i | plan/i, input/i, stats/i | plan/*, state, run | run, codec/* | - | alive/agent/i; watches alive/agent/* |
+| simulator | state, run, stats/simulator | input/* | - | run | alive/simulator/0; watches alive/** |
+| metrics | nothing | run, stats/* | - | - | alive/metrics/0; watches alive/agent/* |
+| codec-server | nothing | - | - | codec/* | alive/codec-server/0; watches its own (health check) |
+| codec-trainer | nothing | everything of the swarm | codec/* | - | alive/codec-trainer/0 |
+| launcher | nothing | stats/simulator | - | - | watches alive/** (`dmpc swarm`) |
+| monitor | nothing | - | - | - | watches alive/** (health checks) |
+
+Every client may learn which key expressions others subscribe to (egress declare_subscriber on the
+swarm's keys): Zenoh clients only send a put that has a subscriber, so a publisher needs it. That
+reveals key expressions, never data.
+"""
+
+from __future__ import annotations
+
+from schemas import keys
+
+SERVICES = ("simulator", "metrics", "codec-server", "codec-trainer", "launcher", "monitor")
+
+
+def service_names(agents: int) -> list[str]:
+    """Returns every identity of a swarm of `agents` agents: agent-0..agent-(N-1), then SERVICES."""
+    return [f"agent-{i}" for i in range(agents)] + list(SERVICES)
+
+
+def _rule(rule_id: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": key_exprs}
+
+
+Grant = tuple[list[str], str, list[str]]  # (Zenoh messages, flow, key expressions)
+
+
+def _publish(*exprs: str) -> list[Grant]:
+    return [(["put"], "ingress", list(exprs))]
+
+
+def _subscribe(*exprs: str) -> list[Grant]:
+    return [(["declare_subscriber"], "ingress", list(exprs)), (["put"], "egress", list(exprs))]
+
+
+def _query(*exprs: str) -> list[Grant]:
+    return [(["query"], "ingress", list(exprs)), (["reply"], "egress", list(exprs))]
+
+
+def _answer(*exprs: str) -> list[Grant]:
+    return [(["declare_queryable", "reply"], "ingress", list(exprs)), (["query"], "egress", list(exprs))]
+
+
+def _token(expr: str) -> list[Grant]:
+    return [(["liveliness_token"], "ingress", [expr])]
+
+
+def _watch(expr: str) -> list[Grant]:
+    return [(["declare_liveliness_subscriber", "liveliness_query"], "ingress", [expr]),
+            (["liveliness_token"], "egress", [expr])]
+
+
+def _grants(swarm: str, name: str) -> list[Grant]:
+    """Returns what one service may do."""
+    p = keys.swarm_prefix(swarm)
+    if name.startswith("agent-"):
+        i = int(name.split("-", 1)[1])
+        return (_publish(keys.plan_key(swarm, i), keys.input_key(swarm, i), keys.stats_key(swarm, i))
+                + _subscribe(keys.plan_key(swarm), keys.state_key(swarm), keys.run_key(swarm))
+                + _query(keys.run_key(swarm), keys.codec_key(swarm))
+                + _token(keys.alive_key(swarm, "agent", i)) + _watch(keys.alive_key(swarm, "agent")))
+    if name == "simulator":
+        return (_publish(keys.state_key(swarm), keys.run_key(swarm), keys.stats_key(swarm, "simulator"))
+                + _subscribe(keys.input_key(swarm)) + _answer(keys.run_key(swarm))
+                + _token(keys.alive_key(swarm, "simulator", 0)) + _watch(f"{p}/alive/**"))
+    if name == "metrics":
+        return (_subscribe(keys.run_key(swarm), keys.stats_key(swarm))
+                + _token(keys.alive_key(swarm, "metrics", 0)) + _watch(keys.alive_key(swarm, "agent")))
+    if name == "codec-server":
+        return (_answer(keys.codec_key(swarm)) + _token(keys.alive_key(swarm, "codec-server", 0))
+                + _watch(keys.alive_key(swarm, "codec-server")))
+    if name == "codec-trainer":
+        return _subscribe(f"{p}/**") + _query(keys.codec_key(swarm)) + _token(f"{p}/alive/codec-trainer/0")
+    if name == "launcher":
+        return _subscribe(keys.stats_key(swarm, "simulator")) + _watch(f"{p}/alive/**")
+    if name == "monitor":
+        return _watch(f"{p}/alive/**")
+    raise ValueError(f"unknown service {name!r}; known: agent-<i>, {', '.join(SERVICES)}")
+
+
+def access_control(swarm: str, agents: int) -> dict:
+    """Returns Zenoh's `access_control` section for the swarm: default deny, one subject and policy per service."""
+    p = keys.swarm_prefix(swarm)
+    rules, subjects, policies = [], [], []
+    for name in service_names(agents):
+        ids = []
+        grants = _grants(swarm, name) + [(["declare_subscriber"], "egress", [f"{p}/**"])]
+        for n, (messages, flow, key_exprs) in enumerate(grants):
+            rule_id = f"{name}-{n}"
+            rules.append(_rule(rule_id, messages, flow, key_exprs))
+            ids.append(rule_id)
+        subjects.append({"id": name, "cert_common_names": [name], "usernames": [name]})
+        policies.append({"id": f"policy-{name}", "rules": ids, "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
