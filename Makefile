@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images e2e reproduce system-deps clean
+.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images e2e secrets reproduce system-deps clean
 
 setup: $(STAMP)
 
@@ -59,6 +59,16 @@ reproduce: setup
 # (Docker engine, debootstrap and qemu-user installed and started if missing; root). Prints the sizes.
 images:
 	deploy/images.sh $(if $(ARCH),--arch $(ARCH))
+
+# The swarm's credentials for compose.yaml (dmpc secure init, run in the runtime image so that the files belong to
+# the containers' user 10001 and to your group): ./secrets. SWARM defaults to .env's DMPC_SWARM, AGENTS to 4.
+SWARM ?= $(or $(shell sed -n 's/^DMPC_SWARM=//p' .env 2>/dev/null),lab)
+secrets:
+	@test ! -e secrets || { echo "secrets/ exists: remove it to make new credentials (rotation)" >&2; exit 1; }
+	mkdir -p secrets
+	docker run --rm --user 0 -v "$(CURDIR)/secrets:/out" $${DMPC_IMAGE:-dmpc-agent:local} dmpc secure init \
+	  --swarm $(SWARM) --agents $(or $(AGENTS),4) --out /out --router tls/router:7447 --router tls/localhost:7447 \
+	  $(foreach r,$(ROUTER),--router $(r)) --owner 10001:$$(id -g)
 
 # The deployment run for real (about 15 min the first time, 5 with cached images): images, `docker compose
 # up` of 4 agents with SHRED, checks from outside, the alert of a stopped agent, an emulated arm64 agent.

@@ -2,8 +2,15 @@
 # Prometheus and Grafana, each its own container.
 #
 #   cp .env.example .env          # then set DMPC_SWARM and GRAFANA_ADMIN_PASSWORD (required)
+#   make secrets                  # the swarm's credentials in ./secrets (dmpc secure init; once)
 #   docker compose up --build     # Grafana: http://localhost:3000 (dashboard "DMPC swarm")
 #   docker compose cp metrics:/var/lib/dmpc/runs ./runs     # the run records
+#
+# Secured by default: the router listens with TLS and requires each client's certificate and password,
+# and its access-control policy lets each service put only its own keys (schemas/policy.py); agents
+# accept only codec bundles signed by the swarm's key. Each container gets only its own credentials, as
+# compose secrets from DMPC_SECRETS (default ./secrets). For loopback experiments without credentials:
+#   docker compose -f compose.yaml -f deploy/insecure.yaml up        (every service logs that it is insecure)
 #
 # Without an image registry (robot labs offline, air-gapped sites): `make images`, then
 #   docker compose -f compose.yaml -f deploy/offline/compose.yaml up
@@ -16,9 +23,10 @@
 #
 # Optional variables (defaults in brackets): DMPC_AGENTS [4], DMPC_CODEC [none], DMPC_TIMING
 # [realtime], DMPC_ITERATIONS [3], DMPC_DURATION_S [60], DMPC_SEED [0], DMPC_RUNS [1; 0 = run again
-# forever], DMPC_START_TIMEOUT_S [120], DMPC_IMAGE [dmpc-agent:local].
+# forever], DMPC_START_TIMEOUT_S [120], DMPC_IMAGE [dmpc-agent:local], DMPC_SECRETS [./secrets].
 #
-# More agents: one more agent block below (agent-4 with "--agent-id", "4") and DMPC_AGENTS=5 in .env.
+# More agents: one more agent block below (agent-4 with "--agent-id", "4", and its secret zenoh-agent-4),
+# DMPC_AGENTS=5 in .env, and credentials for 5 agents (make secrets AGENTS=5).
 # Every agent carries the network alias `agents`, which Prometheus resolves to all of them.
 #
 # Tested by running it: `make e2e` (deploy/offline/e2e.py) builds the images, runs a swarm, and reads
@@ -45,7 +53,8 @@ x-dmpc: &dmpc
   environment: &dmpc-env
     DMPC_SWARM: ${DMPC_SWARM:?set DMPC_SWARM, the swarm name (see .env.example)}
     DMPC_MODE: client
-    DMPC_CONNECT: tcp/router:7447
+    DMPC_CONNECT: tls/router:7447
+    DMPC_ZENOH_CONFIG: /run/secrets/zenoh.json5  # this service's certificate, key and password
     DMPC_NO_MULTICAST_SCOUTING: "true"
     DMPC_METRICS_PORT: "9100"
     DMPC_LOG_LEVEL: info
@@ -57,7 +66,12 @@ x-dmpc: &dmpc
     start_period: 60s
     start_interval: 1s
 
-# One agent; each agent service adds only its id. N and the codec come from the environment.
+# The swarm's public codec-signing key: agents refuse bundles it did not sign.
+x-codec-key: &codec-key
+  source: codec-public-key
+  target: codec-signing.pub
+
+# One agent; each agent service adds only its id and its credentials. N and the codec come from the environment.
 x-agent: &agent
   <<: *dmpc
   profiles: [local]
@@ -65,6 +79,7 @@ x-agent: &agent
     <<: *dmpc-env
     DMPC_AGENTS: ${DMPC_AGENTS:-4}
     DMPC_CODEC: ${DMPC_CODEC:-none}
+    DMPC_CODEC_PUBLIC_KEY: /run/secrets/codec-signing.pub
   depends_on:
     router:
       condition: service_healthy
@@ -77,12 +92,21 @@ x-agent: &agent
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    command: ["-c", "/etc/zenoh/router.json5"]
+    # router.json5 of `dmpc secure init`: TLS with client certificates, users.txt (relative: working_dir), the
+    # access-control policy, and the REST plugin on the container's loopback for the health check.
+    command: ["-c", "/run/secrets/router.json5"]
+    working_dir: /run/secrets
+    environment:  # read by the offline router's health check (dmpc health zenoh), not by zenohd
+      DMPC_CONNECT: tls/localhost:7447
+      DMPC_ZENOH_CONFIG: /run/secrets/monitor.json5
     init: true
     restart: unless-stopped
     logging: *logging
-    volumes:
-      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+    secrets:
+      - router.json5
+      - users.txt
+      - source: zenoh-monitor
+        target: monitor.json5
     ports:
       - "7447:7447"  # robots on the LAN connect here (deploy/pi/README.md)
     healthcheck:
@@ -96,7 +120,13 @@ services:
 
   codec-server:
     <<: *dmpc
-    command: ["dmpc", "codec-server"]
+    # The shipped codecs as signed by the swarm (dmpc secure init copies and signs them into secrets/models).
+    command: ["dmpc", "codec-server", "--models", "/var/lib/dmpc/models"]
+    secrets:
+      - source: zenoh-codec-server
+        target: zenoh.json5
+    volumes:
+      - ${DMPC_SECRETS:-./secrets}/models:/var/lib/dmpc/models:ro
     depends_on:
       router:
         condition: service_healthy
@@ -113,6 +143,9 @@ services:
   metrics:
     <<: *dmpc
     command: ["dmpc", "metrics", "--out", "/var/lib/dmpc/runs"]
+    secrets:
+      - source: zenoh-metrics
+        target: zenoh.json5
     depends_on:
       router:
         condition: service_healthy
@@ -122,15 +155,19 @@ services:
   agent-0:
     <<: *agent
     command: ["dmpc", "agent", "--agent-id", "0"]
+    secrets: [{source: zenoh-agent-0, target: zenoh.json5}, *codec-key]
   agent-1:
     <<: *agent
     command: ["dmpc", "agent", "--agent-id", "1"]
+    secrets: [{source: zenoh-agent-1, target: zenoh.json5}, *codec-key]
   agent-2:
     <<: *agent
     command: ["dmpc", "agent", "--agent-id", "2"]
+    secrets: [{source: zenoh-agent-2, target: zenoh.json5}, *codec-key]
   agent-3:
     <<: *agent
     command: ["dmpc", "agent", "--agent-id", "3"]
+    secrets: [{source: zenoh-agent-3, target: zenoh.json5}, *codec-key]
 
   # The plant and the run: waits (up to DMPC_START_TIMEOUT_S) until all N agents are alive on the
   # router, wherever they run, so it depends on no agent container. One-shot: no restart.
@@ -138,6 +175,9 @@ services:
     <<: *dmpc
     profiles: [local]
     restart: "no"
+    secrets:
+      - source: zenoh-simulator
+        target: zenoh.json5
     command:
       - dmpc
       - simulator
@@ -214,6 +254,31 @@ services:
       retries: 10
       start_period: 20s
       start_interval: 1s
+
+# `make secrets` (dmpc secure init) writes them; each container mounts only its own, read-only.
+secrets:
+  router.json5:
+    file: ${DMPC_SECRETS:-./secrets}/router.json5
+  users.txt:
+    file: ${DMPC_SECRETS:-./secrets}/users.txt
+  codec-public-key:
+    file: ${DMPC_SECRETS:-./secrets}/codec-signing.pub
+  zenoh-monitor:
+    file: ${DMPC_SECRETS:-./secrets}/clients/monitor.json5
+  zenoh-codec-server:
+    file: ${DMPC_SECRETS:-./secrets}/clients/codec-server.json5
+  zenoh-metrics:
+    file: ${DMPC_SECRETS:-./secrets}/clients/metrics.json5
+  zenoh-simulator:
+    file: ${DMPC_SECRETS:-./secrets}/clients/simulator.json5
+  zenoh-agent-0:
+    file: ${DMPC_SECRETS:-./secrets}/clients/agent-0.json5
+  zenoh-agent-1:
+    file: ${DMPC_SECRETS:-./secrets}/clients/agent-1.json5
+  zenoh-agent-2:
+    file: ${DMPC_SECRETS:-./secrets}/clients/agent-2.json5
+  zenoh-agent-3:
+    file: ${DMPC_SECRETS:-./secrets}/clients/agent-3.json5
 
 volumes:
   runs:

@@ -5,8 +5,10 @@
 
 1. `deploy/images.sh`: the runtime image for amd64 and arm64 (Debian-package bases when no registry
    answers) and the offline Prometheus; their sizes.
-2. `docker compose -f compose.yaml -f deploy/offline/compose.yaml up -d` (project `dmpc-e2e`): one
-   realtime run of 4 agents with SHRED. Checked from outside: every container with a health check
+2. `docker compose -f compose.yaml -f deploy/offline/compose.yaml up -d` (project `dmpc-e2e`), secured
+   (credentials of `dmpc secure init`, as `make secrets` makes them): one realtime run of 4 agents with
+   SHRED. The router's published port refuses plain TCP, TLS without a certificate and a wrong password.
+   Checked from outside: every container with a health check
    became healthy; the run record in the `runs` volume has every step of every agent; Prometheus has
    `dmpc_info_received_ratio` for all 4 agents; every query of every dashboard panel returns a series.
 3. `docker compose stop agent-2`: the DmpcAgentDown alert fires for agent 2.
@@ -14,7 +16,8 @@
    sync run; its plans are counted in the record, and its compute time per iteration is reported.
 5. `docker compose down -v` leaves no container, network or volume of the project.
 6. `dmpc fleet` on the local engine as the Pis' Docker host: the image loaded from a tar, two agent
-   containers started and healthy, a sync run of a `dmpc simulator` on this machine with them, stop.
+   containers started with their own credentials and healthy, a secured sync run of a `dmpc simulator`
+   on this machine with them (a `dmpc router` with the swarm's router.json5), stop.
 
 Progress goes to stderr; the last stdout line is one JSON object (images, healthy, agents, steps,
 info_received, panels_with_data, panels, alert, arm64, fleet, seconds). Exit 1 with the reason when a
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -167,8 +171,16 @@ def main(argv: list[str] | None = None) -> int:
     env = {"DMPC_SWARM": "e2e", "GRAFANA_ADMIN_PASSWORD": "unused-offline", "COMPOSE_PROFILES": "local",
            "DMPC_AGENTS": str(AGENTS), "DMPC_CODEC": args.codec, "DMPC_TIMING": "realtime", "DMPC_ITERATIONS": "3",
            "DMPC_DURATION_S": str(args.duration_s), "DMPC_RUNS": "1", "DMPC_IMAGE": "dmpc-agent:local"}
+    secrets_dir = Path(tempfile.mkdtemp(prefix="dmpc-e2e-secrets-")) / "secrets"
+    env["DMPC_SECRETS"] = str(secrets_dir)
     compose = Compose(env)
     try:
+        # The credentials, as `make secrets` makes them: readable by the containers' user (10001).
+        from dmpc.onnx_codec import default_models_dir
+        from services.secure import init
+
+        init("e2e", AGENTS, secrets_dir, ["tls/router:7447", "tls/localhost:7447"], days=2,
+             models=default_models_dir(), owner=(10001, 10001))
         if not args.skip_build:
             log("building the images (deploy/images.sh)")
             arches = "amd64" if args.skip_arm64 else "amd64,arm64"
@@ -199,6 +211,14 @@ def main(argv: list[str] | None = None) -> int:
             f"final value {realtime['final_cost']:.3g}")
         result.update(agents=realtime["agents"], steps=realtime["steps"], info_received=realtime["info_received"],
                       final_cost=realtime["final_cost"], skipped_agent_steps=realtime["skipped"])
+
+        verified = [f"agent-{i}" for i in range(AGENTS)
+                    if "signature verified" in compose("logs", "--no-log-prefix", f"agent-{i}")]
+        if len(verified) != AGENTS:
+            raise E2EError(f"only {verified} loaded a codec bundle with a verified signature")
+        result["codec_signature_verified"] = verified
+        result["router_refuses"] = router_refuses(compose, secrets_dir)
+        log(f"the compose router refused: {', '.join(result['router_refuses'])}")
 
         port = compose("port", "prometheus", "9090").strip().rsplit(":", 1)[-1]
         prometheus = f"http://127.0.0.1:{port}"
@@ -234,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_arm64:
             result["arm64"] = arm64_phase(env)
         compose("down", "-v", "--remove-orphans")
-        result["fleet"] = fleet_phase()
+        result["fleet"] = fleet_phase(secrets_dir)
         leftovers = subprocess.run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={PROJECT}"],
                                    capture_output=True, text=True).stdout.split()
         leftovers += subprocess.run(["docker", "volume", "ls", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}"],
@@ -253,9 +273,36 @@ def main(argv: list[str] | None = None) -> int:
         result.update(error=str(err), seconds=round(time.monotonic() - started))
         print(json.dumps(result))
         return 1
+    finally:
+        shutil.rmtree(secrets_dir.parent, ignore_errors=True)
     result["seconds"] = round(time.monotonic() - started)
     print(json.dumps(result))
     return 0
+
+
+def router_refuses(compose: Compose, secrets_dir: Path) -> list[str]:
+    """Returns the kinds of client the compose router (its published port) refused; raises E2EError if one got in."""
+    import zenoh
+
+    from services.settings import client_config, load_zenoh_config
+
+    port = compose("port", "router", "7447").strip().rsplit(":", 1)[-1]
+    no_cert = load_zenoh_config(secrets_dir / "clients" / "agent-0.json5")
+    no_cert.insert_json5("transport/link/tls/enable_mtls", "false")
+    wrong_password = load_zenoh_config(secrets_dir / "clients" / "agent-0.json5")
+    wrong_password.insert_json5("transport/auth/usrpwd/password", '"guessed"')
+    refused = []
+    for what, conf in (("plain TCP", client_config(f"tcp/127.0.0.1:{port}")), ("TLS without a certificate", no_cert),
+                       ("a wrong password", wrong_password)):
+        if what != "plain TCP":
+            conf.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+        try:
+            zenoh.open(conf).close()
+        except zenoh.ZError:
+            refused.append(what)
+            continue
+        raise E2EError(f"the compose router accepted a client with {what}")
+    return refused
 
 
 def arm64_phase(env: dict[str, str]) -> dict:
@@ -291,12 +338,13 @@ def arm64_phase(env: dict[str, str]) -> dict:
 
 
 
-def fleet_phase() -> dict:
-    """Returns what `dmpc fleet` did with the local engine as the Docker host of a 2-robot fleet."""
-    log("dmpc fleet: two agents on the local engine (image from a tar), a sync run, stop")
+def fleet_phase(secrets_dir: Path) -> dict:
+    """Returns what `dmpc fleet` did with the local engine as the Docker host of a 2-robot secured fleet."""
+    log("dmpc fleet: two agents on the local engine (image from a tar, own credentials), a secured sync run, stop")
     image, port = "dmpc-agent:fleet-e2e", 17461
     dmpc = [sys.executable, "-m", "services.cli"]
-    router = subprocess.Popen([*dmpc, "router", "--listen", f"tcp/127.0.0.1:{port}"], cwd=REPO)
+    router = subprocess.Popen([*dmpc, "router", "--zenoh-config", str(secrets_dir / "router.json5"),
+                               "--listen", f"tls/127.0.0.1:{port}"], cwd=REPO)
     try:
         with tempfile.TemporaryDirectory() as tmp:
             tar = Path(tmp, "agent.tar")
@@ -304,8 +352,9 @@ def fleet_phase() -> dict:
             subprocess.run(["docker", "save", "-o", str(tar), image], check=True)
             subprocess.run(["docker", "rmi", image], check=True, capture_output=True)
             fleet_file = Path(tmp, "fleet.toml")
-            fleet_file.write_text(f'swarm = "e2e-fleet"\nrouter = "tcp/127.0.0.1:{port}"\nimage = "{image}"\n'
-                                  'codec = "none"\n[[agent]]\nhost = "unix:///var/run/docker.sock"\nmetrics_port = 19181\n'
+            fleet_file.write_text(f'swarm = "e2e"\nrouter = "tls/localhost:{port}"\nimage = "{image}"\n'
+                                  f'codec = "none"\nsecrets = "{secrets_dir}"\n'
+                                  '[[agent]]\nhost = "unix:///var/run/docker.sock"\nmetrics_port = 19181\n'
                                   '[[agent]]\nhost = "unix:///var/run/docker.sock"\nmetrics_port = 19182\n')
             deployed = subprocess.run([*dmpc, "fleet", "deploy", str(fleet_file), "--tar", str(tar)], cwd=REPO,
                                       capture_output=True, text=True, timeout=600)
@@ -315,7 +364,8 @@ def fleet_phase() -> dict:
             loaded = "loaded from" in deployed.stderr
             log(f"dmpc fleet deploy: {[(r['container'], r['health']) for r in rows]}")
             sim = subprocess.run([*dmpc, "simulator", "--agents", "2", "--timing", "sync", "--duration-s", "2",
-                                  "--swarm", "e2e-fleet", "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+                                  "--swarm", "e2e", "--mode", "client", "--connect", f"tls/localhost:{port}",
+                                  "--zenoh-config", str(secrets_dir / "clients" / "simulator.json5"),
                                   "--no-multicast-scouting", "--metrics-port", "0", "--start-timeout-s", "120"],
                                  cwd=REPO, capture_output=True, text=True, timeout=300)
             if sim.returncode != 0:

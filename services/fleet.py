@@ -7,7 +7,9 @@
 The fleet file (TOML, deploy/pi/fleet.example.toml) names the swarm, the router endpoint the agents
 connect to, the image and codec, and one [[agent]] table per robot, in agent-id order: its Docker
 host (`ssh://pi@robot0` through the system's ssh and its keys, or a local `unix:///var/run/docker.sock`)
-and optionally its Prometheus port. `deploy` loads the image onto every host that lacks it (from
+and optionally its Prometheus port; `secrets = "DIR"` (credentials of `dmpc secure init`) gives each
+agent its own certificate, password and the codec key, copied into its container, never onto the
+host's disk. `deploy` loads the image onto every host that lacks it (from
 --tar, else streamed from the local engine), replaces the host's container for that agent
 (`dmpc-<swarm>-agent-<id>`, host network, restart unless-stopped, logs capped) and waits until every
 agent reports healthy. Needs the `docker` package (extra `fleet`).
@@ -25,7 +27,8 @@ from pathlib import Path
 
 from schemas.keys import check_name
 
-LABEL = "org.dmpc"  # labels: org.dmpc.swarm, org.dmpc.agent
+LABEL = "org.dmpc"  # labels: org.dmpc.swarm, org.dmpc.agent, org.dmpc.secured
+SECRETS_IN_CONTAINER = "/run/dmpc"  # where an agent's credentials are copied (never a file on the Pi's disk)
 
 
 class FleetError(Exception):
@@ -51,6 +54,7 @@ class Fleet:
     agents: list[AgentHost]
     codec: str = "none"
     environment: dict[str, str] = field(default_factory=dict)
+    secrets: Path | None = None  # credentials of `dmpc secure init`; each agent gets only its own
 
     @classmethod
     def load(cls, path: Path) -> Fleet:
@@ -62,19 +66,49 @@ class Fleet:
         try:
             agents = [AgentHost(i, str(a["host"]), int(a.get("metrics_port", 9100)))
                       for i, a in enumerate(data.get("agent", []))]
+            secrets = Path(path).parent / str(data["secrets"]) if "secrets" in data else None
             fleet = cls(swarm=check_name(str(data["swarm"])), router=str(data["router"]), image=str(data["image"]),
                         codec=str(data.get("codec", "none")), agents=agents,
-                        environment={str(k): str(v) for k, v in data.get("environment", {}).items()})
+                        environment={str(k): str(v) for k, v in data.get("environment", {}).items()}, secrets=secrets)
         except KeyError as err:
             raise FleetError(f"{path}: missing {err.args[0]!r}") from None
         except (TypeError, ValueError) as err:
             raise FleetError(f"{path}: {err}") from None
         if len(agents) < 2:
             raise FleetError(f"{path}: a formation needs at least 2 [[agent]] tables, found {len(agents)}")
+        if secrets is not None:
+            meta = secrets / "swarm.json"
+            try:
+                made_for = json.loads(meta.read_text())
+            except (OSError, ValueError) as err:
+                raise FleetError(f"{path}: secrets = {data['secrets']!r}: {err}") from None
+            if made_for["swarm"] != fleet.swarm or made_for["agents"] < len(agents):
+                raise FleetError(f"{path}: the secrets are for swarm {made_for['swarm']!r} with {made_for['agents']} "
+                                 f"agents, the fleet is {fleet.swarm!r} with {len(agents)}")
         ports = [(a.docker_host, a.metrics_port) for a in agents]
         if len(set(ports)) != len(ports):
             raise FleetError(f"{path}: two agents on one host need different metrics_port values")
         return fleet
+
+    def secrets_archive(self, agent: AgentHost) -> bytes:
+        """Returns a tar of this agent's credentials (its Zenoh config, the codec key) for /run/dmpc in its container:
+        owned by the containers' user, readable by it alone."""
+        import io
+        import tarfile
+
+        files = {"zenoh.json5": self.secrets / "clients" / f"agent-{agent.agent_id}.json5",
+                 "codec-signing.pub": self.secrets / "codec-signing.pub"}
+        buffer = io.BytesIO()
+        with tarfile.open(fileobj=buffer, mode="w") as tar:
+            folder = tarfile.TarInfo("dmpc")
+            folder.type, folder.mode, folder.uid, folder.gid = tarfile.DIRTYPE, 0o700, 10001, 10001
+            tar.addfile(folder)
+            for name, source in files.items():
+                data = source.read_bytes()
+                info = tarfile.TarInfo(f"dmpc/{name}")
+                info.size, info.mode, info.uid, info.gid = len(data), 0o400, 10001, 10001
+                tar.addfile(info, io.BytesIO(data))
+        return buffer.getvalue()
 
     def container_name(self, agent: AgentHost) -> str:
         return f"dmpc-{self.swarm}-agent-{agent.agent_id}"
@@ -94,8 +128,12 @@ class Fleet:
             "log_config": LogConfig(type="json-file", config={"max-size": "10m", "max-file": "3"}),
             "environment": {"DMPC_SWARM": self.swarm, "DMPC_MODE": "client", "DMPC_CONNECT": self.router,
                             "DMPC_NO_MULTICAST_SCOUTING": "true", "DMPC_METRICS_PORT": str(agent.metrics_port),
+                            **({"DMPC_ZENOH_CONFIG": f"{SECRETS_IN_CONTAINER}/zenoh.json5",
+                                "DMPC_CODEC_PUBLIC_KEY": f"{SECRETS_IN_CONTAINER}/codec-signing.pub"}
+                               if self.secrets else {}),
                             **self.environment},
-            "labels": {f"{LABEL}.swarm": self.swarm, f"{LABEL}.agent": str(agent.agent_id)},
+            "labels": {f"{LABEL}.swarm": self.swarm, f"{LABEL}.agent": str(agent.agent_id),
+                       f"{LABEL}.secured": "true" if self.secrets else "false"},
             "healthcheck": {"test": ["CMD", "dmpc", "health", "metrics", "--port", str(agent.metrics_port)],
                             "interval": 5_000_000_000, "timeout": 3_000_000_000, "retries": 5,
                             "start_period": 120_000_000_000},
@@ -180,7 +218,12 @@ def deploy(fleet: Fleet, tar: Path | None, wait_s: float, log=print) -> list[dic
         for old in c.containers.list(all=True, filters={"name": f"^{name}$"}):
             old.remove(force=True)
             log(f"{agent.docker_host}: replaced {name}")
-        c.containers.run(**fleet.run_arguments(agent))
+        arguments = fleet.run_arguments(agent)
+        arguments.pop("detach")
+        container = c.containers.create(**arguments)
+        if fleet.secrets is not None:  # copied into the container before it starts: nothing on the host's disk
+            container.put_archive("/run", fleet.secrets_archive(agent))
+        container.start()
         log(f"{agent.docker_host}: started {name} (agent {agent.agent_id} of {len(fleet.agents)}, router {fleet.router})")
     deadline = time.monotonic() + wait_s
     while True:

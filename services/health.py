@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import urllib.request
+from pathlib import Path
 
 
 def metrics_up(port: int, timeout_s: float) -> str | None:
@@ -26,7 +27,7 @@ def metrics_up(port: int, timeout_s: float) -> str | None:
         return f"metrics endpoint on port {port}: {err}"
 
 
-def zenoh_up(connect: list[str], swarm: str, alive: str | None, timeout_s: float) -> str | None:
+def zenoh_up(connect: list[str], swarm: str, alive: str | None, timeout_s: float, zenoh_config: str | None = None) -> str | None:
     """Returns None when a client session opens on `connect` (and, with `alive`, a token alive/<alive>/* of
     the swarm is visible), else why not."""
     import zenoh
@@ -34,7 +35,15 @@ def zenoh_up(connect: list[str], swarm: str, alive: str | None, timeout_s: float
     from schemas import keys
     from services.settings import client_config
 
-    conf = client_config(connect[0])
+    if zenoh_config:  # the service's own credentials (secured swarm)
+        from services.settings import SettingsError, load_zenoh_config
+
+        try:
+            conf = load_zenoh_config(Path(zenoh_config))
+        except SettingsError as err:
+            return str(err)
+    else:
+        conf = client_config(connect[0])
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     try:
         with zenoh.open(conf) as session:
@@ -58,6 +67,8 @@ def parser() -> argparse.ArgumentParser:
                    help="endpoints, comma-separated (default DMPC_CONNECT)")
     z.add_argument("--swarm", default=os.environ.get("DMPC_SWARM", "default"), help="swarm name (default DMPC_SWARM)")
     z.add_argument("--alive", default=None, help="role whose liveliness token must be visible, e.g. codec-server")
+    z.add_argument("--zenoh-config", default=os.environ.get("DMPC_ZENOH_CONFIG"),
+                   help="Zenoh client config with credentials (default DMPC_ZENOH_CONFIG)")
     for q in (m, z):
         q.add_argument("--timeout-s", type=float, default=2.0, help="seconds to wait for an answer")
     return p
@@ -69,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "metrics":
         problem = metrics_up(args.port, args.timeout_s)
     else:
-        problem = zenoh_up([e for e in args.connect.split(",") if e], args.swarm, args.alive, args.timeout_s)
+        problem = zenoh_up([e for e in args.connect.split(",") if e], args.swarm, args.alive, args.timeout_s,
+                           args.zenoh_config)
     if problem:
         print(f"dmpc health: {problem}", file=sys.stderr)
         return 1

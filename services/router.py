@@ -47,9 +47,9 @@ def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc router`."""
     p = argparse.ArgumentParser(prog="dmpc router", description="Zenoh router for a swarm")
     env = os.environ.get("DMPC_ZENOH_CONFIG")
-    p.add_argument("--zenoh-config", "--config", dest="config", type=Path, default=Path(env) if env else None,
+    p.add_argument("-c", "--zenoh-config", "--config", dest="config", type=Path, default=Path(env) if env else None,
                    help="Zenoh config file (JSON5), e.g. deploy/zenoh/router.json5 or the router.json5 of "
-                        "`dmpc secure init` (default DMPC_ZENOH_CONFIG)")
+                        "`dmpc secure init` (default DMPC_ZENOH_CONFIG; -c as zenohd spells it)")
     p.add_argument("--listen", default="", help="endpoints, comma-separated (default: the file's, else tcp/127.0.0.1:7447)")
     p.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting")
     return p

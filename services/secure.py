@@ -14,6 +14,7 @@ Writes into --out (files with secrets are mode 0600; --out refuses to overwrite 
                                 and password, the router endpoints; pass it as --zenoh-config / DMPC_ZENOH_CONFIG
     codec-signing.key/.pub      Ed25519 key pair: the trainer signs codec bundles, agents verify them
     swarm.json                  the swarm name, N, the router endpoints and the service names
+    models/                     the shipped codec bundles, each with the swarm's signature (manifest.sig)
 
 Both mutual TLS and user/password are used, because Zenoh 1.10 combines them (both must pass) and the
 access-control subject of each service requires both its certificate's common name and its user name:
@@ -124,6 +125,10 @@ def router_config(swarm: str, agents: int, ca_pem: bytes, key_pem: bytes, cert_p
             "auth": {"usrpwd": {"dictionary_file": "users.txt"}},
         },
         "access_control": access_control(swarm, agents),
+        # zenohd (compose.yaml's official router image): its REST plugin answers the container's health check on
+        # the container's loopback only, and the admin space is read-only. The Python router ignores plugins.
+        "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
+        "plugins": {"rest": {"http_port": "127.0.0.1:8000"}},
     }
 
 
@@ -154,8 +159,11 @@ def _json5(obj: dict, comment: str) -> str:
     return "".join(f"// {line}\n" for line in comment.splitlines()) + json.dumps(obj, indent=2) + "\n"
 
 
-def init(swarm: str, agents: int, out: Path, routers: list[str], days: int = 365, force: bool = False) -> dict:
-    """Returns {file: purpose} after writing every credential of the swarm into `out`."""
+def init(swarm: str, agents: int, out: Path, routers: list[str], days: int = 365, force: bool = False,
+         models: Path | None = None, owner: tuple[int, int] | None = None) -> dict:
+    """Returns {file: purpose} after writing every credential of the swarm into `out`: with `models`, also a copy of
+    those codec bundles signed by the swarm's key (out/models, what a secured codec server serves); with `owner`
+    (uid, gid), every file is chowned to it (the containers' user, 10001, reads them)."""
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
     check_name(swarm)
@@ -196,6 +204,22 @@ def init(swarm: str, agents: int, out: Path, routers: list[str], days: int = 365
     _write(out / "swarm.json", json.dumps({"swarm": swarm, "agents": agents, "routers": routers,
                                            "services": service_names(agents)}, indent=2) + "\n", secret=False)
     written["swarm.json"] = "what these credentials are for (dmpc swarm --secure reads it)"
+    if models is not None:
+        import shutil
+
+        from schemas.codec import sign_bundles
+
+        for manifest in sorted(Path(models).glob("*/manifest.json")):
+            shutil.copytree(manifest.parent, out / "models" / manifest.parent.name, dirs_exist_ok=True)
+        signed = sign_bundles(out / "models", _pem_key(signing))
+        written["models/"] = f"the codecs {', '.join(signed)}, signed by the swarm (the codec server serves them)"
+    if owner is not None:  # the containers' user reads its secrets; the owner's group (the operator) may too
+        for path in [out, *out.rglob("*")]:
+            os.chown(path, *owner)
+            if path.is_dir():
+                os.chmod(path, 0o750)
+            elif path.stat().st_mode & 0o077 == 0:
+                os.chmod(path, 0o440)
     return written
 
 
@@ -212,6 +236,9 @@ def parser() -> argparse.ArgumentParser:
                         "into the router certificate")
     i.add_argument("--days", type=int, default=365, help="validity of every certificate")
     i.add_argument("--force", action="store_true", help="replace the credentials in a non-empty --out")
+    i.add_argument("--no-models", action="store_true", help="do not copy and sign the shipped codec bundles into --out/models")
+    i.add_argument("--owner", default=None, metavar="UID:GID",
+                   help="chown every file (root only), e.g. 10001:10001, the user of the dmpc containers")
     g = sub.add_parser("sign-codecs", help="sign every codec bundle in a models folder (writes manifest.sig)")
     g.add_argument("--key", type=Path, required=True, help="codec-signing.key of `dmpc secure init`")
     g.add_argument("--models", type=Path, default=None, help="folder of bundles (default: the shipped models/)")
@@ -230,7 +257,13 @@ def main(argv: list[str] | None = None) -> int:
             for name in sign_bundles(models, args.key.read_bytes()):
                 print(f"{models / name / 'manifest.sig'}  signed")
             return 0
-        written = init(args.swarm, args.agents, args.out, args.router or [DEFAULT_ROUTER], args.days, args.force)
+        from dmpc.onnx_codec import default_models_dir
+
+        owner = tuple(int(x) for x in args.owner.split(":", 1)) if args.owner else None
+        if owner is not None and len(owner) != 2:
+            raise ValueError(f"--owner must be UID:GID, got {args.owner!r}")
+        written = init(args.swarm, args.agents, args.out, args.router or [DEFAULT_ROUTER], args.days, args.force,
+                       models=None if args.no_models else default_models_dir(), owner=owner)
     except (ValueError, FileExistsError, OSError) as err:  # BundleError is a ValueError
         print(f"dmpc secure: {err}", file=sys.stderr)
         return 2

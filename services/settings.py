@@ -63,6 +63,11 @@ class ConnectionSettings(BaseSettings):
     def _swarm_name(cls, value: str) -> str:
         return check_name(value)
 
+    @field_validator("zenoh_config", mode="before")
+    @classmethod
+    def _no_file(cls, value):
+        return None if value == "" else value  # DMPC_ZENOH_CONFIG="" (the insecure override): no file
+
 
 def client_config(endpoint: str) -> zenoh.Config:
     """Returns a Zenoh client configuration that connects to one endpoint, multicast scouting off."""

@@ -35,6 +35,7 @@ COMPOSE = ROOT / "compose.yaml"
 PI_COMPOSE = ROOT / "deploy" / "pi" / "compose.agent.yaml"
 OFFLINE = ROOT / "deploy" / "offline" / "compose.yaml"
 ARM64_AGENT = ROOT / "deploy" / "offline" / "arm64-agent.yaml"
+INSECURE = ROOT / "deploy" / "insecure.yaml"
 ALERTS = ROOT / "deploy" / "prometheus" / "alerts.yml"
 PROMETHEUS = ROOT / "deploy" / "prometheus" / "prometheus.yml"
 GRAFANA = ROOT / "deploy" / "grafana"
@@ -182,7 +183,8 @@ def models(tmp_path_factory) -> dict:
     return {COMPOSE: _compose_model(COMPOSE, COMPOSE_ENV, tmp),
             PI_COMPOSE: _compose_model(PI_COMPOSE, _example_env(PI_COMPOSE), tmp),
             "offline": _compose_model(OFFLINE_FILES, COMPOSE_ENV, tmp),
-            "mixed": _compose_model(MIXED_FILES, COMPOSE_ENV, tmp)}
+            "mixed": _compose_model(MIXED_FILES, COMPOSE_ENV, tmp),
+            "insecure": _compose_model([COMPOSE, INSECURE], COMPOSE_ENV, tmp)}
 
 
 class _ComposeLoader(yaml.SafeLoader):
@@ -204,7 +206,10 @@ SERVICE_IDS = [f"{f if isinstance(f, str) else f.relative_to(ROOT)}:{s}" for f, 
 
 
 def _command(service: dict) -> list[str]:
-    return service.get("command") or []
+    """Returns the argv a service runs after tini: its entrypoint from `dmpc` on (if any), then its command."""
+    entrypoint = service.get("entrypoint") or []
+    head = entrypoint[entrypoint.index("dmpc"):] if "dmpc" in entrypoint else []
+    return head + (service.get("command") or [])
 
 
 def _flag(argv: list[str], flag: str) -> str | None:
@@ -213,8 +218,9 @@ def _flag(argv: list[str], flag: str) -> str | None:
 
 # --- compose ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("files", [[COMPOSE], [PI_COMPOSE], OFFLINE_FILES, MIXED_FILES],
-                         ids=["compose", "pi", "offline", "offline+arm64"])
+@pytest.mark.parametrize("files", [[COMPOSE], [PI_COMPOSE], OFFLINE_FILES, MIXED_FILES, [COMPOSE, INSECURE],
+                                   [*OFFLINE_FILES, INSECURE]],
+                         ids=["compose", "pi", "offline", "offline+arm64", "insecure", "offline+insecure"])
 def test_compose_files_validate_against_the_compose_specification(files, tmp_path):
     env = _example_env(PI_COMPOSE) if files == [PI_COMPOSE] else COMPOSE_ENV
     proc = _compose_run(files, env, "config", "--quiet", tmp=tmp_path)
@@ -264,7 +270,8 @@ def test_compose_keeps_the_official_images_and_the_override_replaces_only_those(
     assert changed == {"router", "prometheus", "grafana"}
     ours = official["metrics"]["image"]
     assert offline["router"]["image"] == offline["grafana"]["image"] == ours
-    assert _command(offline["router"])[:2] == ["dmpc", "router"] and "--config" in _command(offline["router"])
+    assert _command(offline["router"])[:3] == ["dmpc", "router", "-c"]
+    assert official["router"]["command"] == offline["router"]["command"], "the same router config both ways"
     assert _command(offline["grafana"])[:3] == ["dmpc", "dashboard", "check"]
     assert not offline["grafana"].get("ports"), "the stand-in for Grafana publishes nothing"
 
@@ -592,18 +599,37 @@ def test_dashboard_queries_parse_with_promtool(tmp_path):
 
 # --- Zenoh router -----------------------------------------------------------------------------
 
-def test_router_config_is_a_valid_zenoh_config(models):
+def test_router_configs_are_valid_and_each_service_connects_with_its_own_credentials(models, tmp_path):
     import zenoh
 
-    config = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / "router.json5"))  # strict: unknown keys fail
-    assert json.loads(config.get_json("mode")) == "router"
-    assert json.loads(config.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
-    rest_port = json.loads(config.get_json("plugins/rest"))["http_port"]
+    from services.secure import init
+
+    plain = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / "router.json5"))  # strict: unknown keys fail
+    assert json.loads(plain.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    init("lab", 4, tmp_path / "secrets", ["tls/router:7447"], days=1)
+    secured = zenoh.Config.from_file(str(tmp_path / "secrets" / "router.json5"))
+    assert json.loads(secured.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
     services = models[COMPOSE]["services"]
-    assert f"http://127.0.0.1:{rest_port}/" in " ".join(services["router"]["healthcheck"]["test"])
+    for config in (plain, secured):  # zenohd's REST plugin answers the router's health check either way
+        rest = str(json.loads(config.get_json("plugins/rest"))["http_port"]).rsplit(":", 1)[-1]
+        assert f"http://127.0.0.1:{rest}/" in " ".join(services["router"]["healthcheck"]["test"])
+    names = {s["source"] for s in services["router"]["secrets"]}
+    assert {"router.json5", "users.txt"} <= names
     for name, service in services.items():
+        if _command(service)[:1] != ["dmpc"]:
+            continue
+        env = service["environment"]
+        assert env["DMPC_CONNECT"] == "tls/router:7447" and env["DMPC_ZENOH_CONFIG"] == "/run/secrets/zenoh.json5", name
+        own = [s for s in service["secrets"] if s["target"] == "zenoh.json5"]
+        assert [s["source"] for s in own] == [f"zenoh-{name}"], f"{name} must mount its own credentials only"
+        source = Path(models[COMPOSE]["secrets"][own[0]["source"]]["file"]).name
+        assert (tmp_path / "secrets" / "clients" / source).exists(), f"dmpc secure init writes no {source}"
+        if name.startswith("agent-"):
+            assert env["DMPC_CODEC_PUBLIC_KEY"] == "/run/secrets/codec-signing.pub"
+    for name, service in models["insecure"]["services"].items():
         if _command(service)[:1] == ["dmpc"]:
-            assert service["environment"]["DMPC_CONNECT"] == "tcp/router:7447", name
+            assert service["environment"]["DMPC_CONNECT"] == "tcp/router:7447" and not service.get("secrets"), name
+    assert models["insecure"]["services"]["router"]["ports"][0]["host_ip"] == "127.0.0.1"
 
 
 # --- Dockerfile -------------------------------------------------------------------------------

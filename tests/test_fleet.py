@@ -13,8 +13,19 @@ from services.settings import parse_settings
 EXAMPLE = Path(__file__).resolve().parent.parent / "deploy" / "pi" / "fleet.example.toml"
 
 
-def test_example_fleet_gives_each_robot_its_id_and_the_formation_size(monkeypatch):
-    fleet = Fleet.load(EXAMPLE)
+@pytest.fixture
+def example(tmp_path):
+    """Returns the example fleet file beside credentials of `dmpc secure init` for its swarm."""
+    from services.secure import init
+
+    init("lab", 4, tmp_path / "secrets", ["tls/192.168.1.10:7447"], days=1)
+    path = tmp_path / "fleet.toml"
+    path.write_text(EXAMPLE.read_text().replace('secrets = "../../secrets"', 'secrets = "secrets"'))
+    return path
+
+
+def test_example_fleet_gives_each_robot_its_id_and_the_formation_size(example, monkeypatch):
+    fleet = Fleet.load(example)
     assert [a.agent_id for a in fleet.agents] == [0, 1, 2, 3]
     for agent in fleet.agents:
         args = fleet.run_arguments(agent)
@@ -25,8 +36,30 @@ def test_example_fleet_gives_each_robot_its_id_and_the_formation_size(monkeypatc
             monkeypatch.setenv(key, value)
         settings = parse_settings(AgentConfig, args["command"][2:], "dmpc agent")  # what the container will run
         assert (settings.agent_id, settings.agents, settings.swarm) == (agent.agent_id, 4, "lab")
-        assert settings.connect == ["tcp/192.168.1.10:7447"] and settings.no_multicast_scouting
+        assert settings.connect == ["tls/192.168.1.10:7447"] and settings.no_multicast_scouting
+        assert str(settings.zenoh_config) == "/run/dmpc/zenoh.json5"
+        assert str(settings.codec_public_key) == "/run/dmpc/codec-signing.pub"
         assert args["healthcheck"]["test"][-1] == str(settings.metrics_port)
+
+
+def test_each_agent_gets_only_its_own_credentials_readable_by_the_container_user(example):
+    import io
+    import tarfile
+
+    fleet = Fleet.load(example)
+    with tarfile.open(fileobj=io.BytesIO(fleet.secrets_archive(fleet.agents[2]))) as tar:
+        members = {m.name: m for m in tar.getmembers()}
+        assert set(members) == {"dmpc", "dmpc/zenoh.json5", "dmpc/codec-signing.pub"}
+        assert all(m.uid == 10001 and not m.mode & 0o077 for m in members.values())
+        config = tar.extractfile("dmpc/zenoh.json5").read()
+    assert config == (example.parent / "secrets" / "clients" / "agent-2.json5").read_bytes()
+
+
+def test_secrets_of_another_swarm_are_refused(example):
+    text = example.read_text().replace('swarm = "lab"', 'swarm = "other"')
+    example.write_text(text)
+    with pytest.raises(FleetError, match="secrets are for swarm 'lab'"):
+        Fleet.load(example)
 
 
 @pytest.mark.parametrize("text,needle", [

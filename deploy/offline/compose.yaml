@@ -6,8 +6,9 @@
 #   docker compose -f compose.yaml -f deploy/offline/compose.yaml up
 #
 # - router: our image running `dmpc router` (a Zenoh router in a Python process) from the same
-#   deploy/zenoh/router.json5. zenohd's REST plugin does not exist there, so its health check is a
-#   Zenoh client session (`dmpc health zenoh`).
+#   router.json5 of `dmpc secure init` (deploy/insecure.yaml: deploy/zenoh/router.json5). zenohd's REST
+#   plugin does not exist there, so its health check is a Zenoh client session with the `monitor`
+#   identity (`dmpc health zenoh`).
 # - prometheus: Debian's prometheus package (2.42; the official image is 3.5), same config and paths.
 # - grafana: no Grafana image or package can be had offline. The service is replaced by one that says
 #   so and then checks every query of the dashboard against Prometheus every 30 s, logging which
@@ -16,9 +17,10 @@ services:
   router:
     image: ${DMPC_IMAGE:-dmpc-agent:local}
     init: false  # the image's tini is PID 1
-    command: ["dmpc", "router", "--config", "/etc/zenoh/router.json5"]
-    healthcheck:
-      test: ["CMD", "dmpc", "health", "zenoh", "--connect", "tcp/127.0.0.1:7447"]
+    # compose.yaml's command (-c FILE, as zenohd takes it) goes to `dmpc router`, which takes -c too.
+    entrypoint: ["/usr/bin/tini", "--", "dmpc", "router"]
+    healthcheck:  # DMPC_CONNECT and DMPC_ZENOH_CONFIG (the monitor identity) from compose.yaml's router
+      test: ["CMD", "dmpc", "health", "zenoh"]
 
   prometheus:
     image: ${DMPC_PROMETHEUS_IMAGE:-dmpc-prometheus:local}

@@ -1,6 +1,8 @@
 # One DMPC agent on a Raspberry Pi 5, talking to the swarm's router on the LAN.
 #
 #   cp agent.env.example .env     # set DMPC_AGENT_ID, DMPC_AGENTS, DMPC_ROUTER, DMPC_SWARM
+#   # beside it: zenoh.json5 (secrets/clients/agent-<id>.json5) and codec-signing.pub, readable by uid 10001:
+#   sudo chown 10001 zenoh.json5 codec-signing.pub && chmod 0400 zenoh.json5
 #   docker compose -f compose.agent.yaml up -d
 #
 # (`dmpc fleet deploy` on the laptop starts the same container on every Pi without this file: see
@@ -32,10 +34,15 @@ services:
     environment:
       DMPC_SWARM: ${DMPC_SWARM:?set DMPC_SWARM, the same swarm name as the router side}
       DMPC_MODE: client
-      DMPC_CONNECT: ${DMPC_ROUTER:?set DMPC_ROUTER, the router endpoint, e.g. tcp/192.168.1.10:7447}
+      DMPC_CONNECT: ${DMPC_ROUTER:?set DMPC_ROUTER, the router endpoint, e.g. tls/192.168.1.10:7447}
+      DMPC_ZENOH_CONFIG: /run/dmpc/zenoh.json5           # this robot's certificate, key and password
+      DMPC_CODEC_PUBLIC_KEY: /run/dmpc/codec-signing.pub  # codecs must be signed by the swarm
       DMPC_NO_MULTICAST_SCOUTING: "true"
       DMPC_METRICS_PORT: "9100"
       DMPC_LOG_LEVEL: info
+    volumes:
+      - ./zenoh.json5:/run/dmpc/zenoh.json5:ro
+      - ./codec-signing.pub:/run/dmpc/codec-signing.pub:ro
     healthcheck:
       test: ["CMD", "dmpc", "health", "metrics"]
       interval: 10s

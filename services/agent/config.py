@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from services.settings import ConnectionSettings
 
@@ -31,6 +31,11 @@ class AgentConfig(ConnectionSettings):
     sync_timeout_s: float = Field(10.0, gt=0, description="sync mode: longest wait for a peer's plan")
     input_guard_s: float = Field(0.02, ge=0, description="realtime: time kept free before the next tick for the input")
     runs: int = Field(0, ge=0, description="exit after this many runs (0: serve forever)")
+
+    @field_validator("codec_public_key", mode="before")
+    @classmethod
+    def _no_key(cls, value):
+        return None if value == "" else value  # DMPC_CODEC_PUBLIC_KEY="" (the insecure override): no check
 
     @model_validator(mode="after")
     def _index_in_formation(self) -> AgentConfig:
