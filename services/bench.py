@@ -98,6 +98,11 @@ SCRIPT_SECTIONS = [  # (heading, explanation, command): scripts that print Markd
      "Two Zenoh sessions in one process (same clock) through a router process on loopback; latency "
      "includes encode and decode.",
      ["-m", "services.bench_swarm", "--messages", "{messages}"]),
+    ("Security: the secured bus against the plain one",
+     "Plan latency through a plain TCP router and through a router with TLS, client certificates, "
+     "passwords and the access-control policy of `dmpc secure init`, alternating; then the realtime swarm "
+     "of 4 agents at p_bar = 27 with SHRED on loopback (`dmpc swarm`), plain and secured alternating.",
+     ["-m", "services.bench_security", "--messages", "{messages}", "--duration", "15", "--runs", "{runs}"]),
 ]
 
 
@@ -105,7 +110,8 @@ def script_sections(quick: bool) -> list[str]:
     """Returns the sections printed by the codec and swarm benchmark scripts."""
     rows: list[str] = []
     for heading, text, args in SCRIPT_SECTIONS:
-        argv = [a.format(calls=200 if quick else 2000, messages=100 if quick else 500) for a in args]
+        argv = [a.format(calls=200 if quick else 2000, messages=100 if quick else 500, runs=1 if quick else 3)
+                for a in args]
         proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, timeout=1800)
         body = proc.stdout.strip() if proc.returncode == 0 else f"(failed: {proc.stderr.strip().splitlines()[-1:]})"
         rows += ["", f"## {heading}", "", text, f"Command: `python {' '.join(argv)}`", "", body]
