@@ -325,13 +325,119 @@ def _write_table(out: Path, header: list[str], rows: list[list], title: str) -> 
     return text
 
 
-def report(name: str, records: list[dict], out_dir: Path) -> str:
-    """Returns the Markdown of one experiment's tables; writes CSV, Markdown and PNG into out_dir."""
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    """Saves and closes a figure, after logging what figure_defects finds wrong with it."""
+    from services.figures import figure_defects
+
+    for defect in figure_defects(fig):
+        print(f"reproduce: {path.name}: {defect}", file=sys.stderr)
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+
+
+def channel_figure(rows: list[list]):
+    """Returns the table-channel figure: info received per configuration, ours as bars, the paper's as marks."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from services.figures import codec_style
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(max(9, 0.75 * len(rows)), 4.8))
+    ax.bar(range(len(rows)), [float(r[6]) for r in rows], color=[codec_style(r[0])["color"] for r in rows])
+    ax.scatter(range(len(rows)), [float(r[7]) if r[7] != "" else np.nan for r in rows], color="k", marker="_", s=300)
+    ax.set_xticks(range(len(rows)), [f"{r[0]} N={r[1]} H={r[2]} p={r[3]}" for r in rows], fontsize=7, rotation=90)
+    ax.set_ylabel("info received in %")
+    ax.set_ylim(0, 135)  # room above 100 % for the legend
+    codecs = list(dict.fromkeys(r[0] for r in rows))
+    handles = [Patch(color=codec_style(c)["color"], label=c) for c in codecs]
+    handles.append(Line2D([], [], color="k", marker="_", ls="", markersize=14, label="paper (Pis, Wi-Fi)"))
+    ax.legend(handles=handles, loc="upper center", ncol=min(len(handles), 5), fontsize=7, frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def cdf_figure(by_codec: dict[tuple[str, int], list[float]]):
+    """Returns the cdf-y figure: H = 20 for every codec (left), the variable-horizon codecs at the other H (right),
+    a codec's colour in both panels and a line style per H."""
+    from matplotlib.lines import Line2D
+
+    from services.figures import codec_style
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    other_h = sorted({h for (c, h) in by_codec if h != 20 and c in VARIABLE_H})
+    styles = ["-", "--", "-.", ":", (0, (5, 1)), (0, (1, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (8, 2, 1, 2))]
+    for (c, h), ys in sorted(by_codec.items()):
+        ys = np.sort(ys)
+        cdf = np.arange(1, len(ys) + 1) / len(ys)
+        if h == 20:
+            axes[0].step(ys, cdf, where="post", label=c, **codec_style(c))
+        elif c in VARIABLE_H:
+            axes[1].step(ys, cdf, where="post", color=codec_style(c)["color"],
+                         linestyle=styles[other_h.index(h) % len(styles)], lw=1.1)
+    right = [Line2D([], [], color=codec_style(c)["color"], label=c) for c in VARIABLE_H
+             if any(k[0] == c and k[1] != 20 for k in by_codec)]
+    right += [Line2D([], [], color="gray", linestyle=styles[i % len(styles)], label=f"H={h}") for i, h in enumerate(other_h)]
+    for ax, title in zip(axes, ["H = 20, every codec", "variable-horizon codecs, other H"], strict=True):
+        ax.set_xscale("log")
+        ax.set_xlabel("y-error at 300 s in m")
+        ax.set_ylabel("empirical CDF")
+        ax.set_ylim(0, 1.45)  # room above the curves for the legend
+        ax.set_title(title)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(loc="upper left", ncol=4, fontsize=6, frameon=False)
+    if right:
+        axes[1].legend(handles=right, loc="upper left", ncol=4, fontsize=6, frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def value_figure(name: str, rows: list[list]):
+    """Returns the figure of a value-function table: the mean final value per codec over N (table-h20) or over H
+    (table-horizons, with the paper's as a thin dashed line of the same colour)."""
+    from services.figures import codec_style
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    xs = sorted({r[2] for r in rows if r[2] != "all"}) if name == "table-h20" else sorted({r[1] for r in rows})
+    lows = []
+    for c in sorted({r[0] for r in rows}):
+        style = codec_style(c)
+        if name == "table-h20":
+            ys = [next((r[4] for r in rows if r[0] == c and r[2] == x), np.nan) for x in xs]
+        else:  # the mean over all N at each H, and the paper's as a dashed line
+            ys = [next((r[4] for r in rows if r[0] == c and r[1] == x and r[2] == "all"), np.nan) for x in xs]
+            paper = [(PAPER_HORIZONS.get((c, x)) or (np.nan,))[0] for x in xs]
+            paper = [1e-16 if v is None else v for v in paper]
+            ax.semilogy(xs, paper, ls=":", lw=1, color=style["color"], alpha=0.8)
+        ys = np.maximum(np.asarray(ys, float), 1e-30)
+        lows.append(np.nanmin(ys) if np.isfinite(ys).any() else 1.0)
+        ax.semilogy(xs, ys, marker="o", label=c, **style)
+    if name == "table-horizons":
+        ax.plot([], [], ls=":", color="gray", label="paper")
+    ax.set_xticks(xs)
+    ax.set_xlabel("N" if name == "table-h20" else "H")
+    ax.set_ylabel("mean value function at T_end")
+    bottom, top = ax.get_ylim()
+    ax.set_ylim(bottom, top * 1e8)  # decades of room above the lines for the legend
+    ax.legend(loc="upper center", ncol=4, fontsize=7, frameon=False)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def report(name: str, records: list[dict], out_dir: Path) -> str:
+    """Returns the Markdown of one experiment's tables; writes CSV, Markdown and PNG into out_dir."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if not records:
         text = f"### {name}\n\nNo runs (every run was filtered out by --agents/--codecs).\n"
@@ -351,20 +457,9 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
         rows.sort(key=lambda r: (r[1], r[2], r[3], r[0] != "none", r[0]))
         text = _write_table(out_dir / name, ["codec", "N", "H", "p_bar", "T_end", "runs", "info received %", "paper %",
                                              "mean final value", "plan bytes"], rows, f"{name} ({CHANNEL})")
-        fig, ax = plt.subplots(figsize=(9, 4))
-        labels = [f"{r[0]}\nN={r[1]} H={r[2]} p={r[3]}" for r in rows]
-        ax.bar(range(len(rows)), [float(r[6]) for r in rows], color="tab:blue", label="ours (channel model)")
-        ax.scatter(range(len(rows)), [float(r[7]) if r[7] != "" else np.nan for r in rows], color="k", marker="_", s=300,
-                   label="paper (Raspberry Pis, Wi-Fi)")
-        ax.set_xticks(range(len(rows)), labels, fontsize=7)
-        ax.set_ylabel("info received in %")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(out_dir / f"{name}.png", dpi=110)
-        plt.close(fig)
+        _save(channel_figure(rows), out_dir / f"{name}.png")
         return text
     if name == "cdf-y":
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
         by_codec: dict[tuple[str, int], list[float]] = {}
         for r in records:
             by_codec.setdefault((r["codec"], r["horizon"]), []).append(max(r["final_y_error"], 1e-16))
@@ -373,19 +468,7 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
             ys = np.sort(ys)
             rows.append([c, h, len(ys), float(np.median(ys)), float(np.max(ys)), f"{100 * np.mean(ys < 1e-9):.0f}",
                          f"{100 * np.mean(ys < 1e-3):.0f}"])
-            ax = axes[0] if h == 20 else axes[1]
-            if h == 20 or c in VARIABLE_H:
-                ax.step(ys, np.arange(1, len(ys) + 1) / len(ys), where="post", label=f"{c}" if h == 20 else f"{c} H={h}")
-        for ax, title in zip(axes, ["H = 20, every codec", "variable-horizon codecs, other H"], strict=True):
-            ax.set_xscale("log")
-            ax.set_xlabel("y-error at 300 s in m")
-            ax.set_ylabel("empirical CDF")
-            ax.set_title(title)
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=6)
-        fig.tight_layout()
-        fig.savefig(out_dir / f"{name}.png", dpi=110)
-        plt.close(fig)
+        _save(cdf_figure(by_codec), out_dir / f"{name}.png")
         return _write_table(out_dir / name, ["codec", "H", "runs", "median y-error m", "max y-error m", "% below 1e-9 m",
                                              "% below 1 mm"], rows, name)
     groups = {}
@@ -405,27 +488,7 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
     if name in ("table-h20", "table-horizons"):
         header += ["paper mean", "paper max", "paper min"]
     rows = [r + [""] * (len(header) - len(r)) for r in rows]
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    xs = sorted({r[2] for r in rows if r[2] != "all"}) if name == "table-h20" else sorted({r[1] for r in rows})
-    for k, c in enumerate(sorted({r[0] for r in rows})):
-        color = f"C{k % 10}"
-        if name == "table-h20":
-            ys = [next((r[4] for r in rows if r[0] == c and r[2] == x), np.nan) for x in xs]
-        else:  # the mean over all N at each H, and the paper's as a dashed line
-            ys = [next((r[4] for r in rows if r[0] == c and r[1] == x and r[2] == "all"), np.nan) for x in xs]
-            paper = [(PAPER_HORIZONS.get((c, x)) or (np.nan,))[0] for x in xs]
-            paper = [1e-16 if v is None else v for v in paper]
-            ax.semilogy(xs, paper, ls="--", lw=1, color=color, alpha=0.7)
-        ax.semilogy(xs, np.maximum(ys, 1e-30), marker="o", label=c, color=color)
-    if name == "table-horizons":
-        ax.plot([], [], ls="--", color="gray", label="paper")
-    ax.set_xlabel("N" if name == "table-h20" else "H")
-    ax.set_ylabel("mean value function at T_end")
-    ax.legend(fontsize=7)
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_dir / f"{name}.png", dpi=110)
-    plt.close(fig)
+    _save(value_figure(name, rows), out_dir / f"{name}.png")
     return _write_table(out_dir / name, header, rows, name)
 
 
