@@ -25,7 +25,7 @@ demo: setup
 	$(PY) -m services.demo
 
 simulate: setup
-	$(VENV)/bin/dmpc simulate --agents 4 --duration 100 --out runs/simulate --plot
+	$(VENV)/bin/dmpc simulate --agents 4 --duration-s 100 --out runs/simulate --plot
 
 # pytest exit code 5 means no test ran: that is a failure of the run we meant.
 test: setup system-deps
@@ -48,7 +48,7 @@ schemas: setup
 	$(PY) -m schemas.export
 
 swarm: setup
-	$(VENV)/bin/dmpc swarm --agents 4 --mode realtime --duration 60 --out runs/swarm
+	$(VENV)/bin/dmpc swarm --agents 4 --timing realtime --duration-s 60 --out runs/swarm
 
 # The paper's scale takes about 7 to 8 hours on 2 cores (table-h20 alone about 4, measured: BENCHMARKS.md);
 # `make reproduce SCENARIOS=20` caps every table cell (about 1.5 hours).

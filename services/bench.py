@@ -102,7 +102,7 @@ SCRIPT_SECTIONS = [  # (heading, explanation, command): scripts that print Markd
      "Plan latency through a plain TCP router and through a router with TLS, client certificates, "
      "passwords and the access-control policy of `dmpc secure init`, alternating; then the realtime swarm "
      "of 4 agents at p_bar = 27 with SHRED on loopback (`dmpc swarm`), plain and secured alternating.",
-     ["-m", "services.bench_security", "--messages", "{messages}", "--duration", "15", "--runs", "{runs}"]),
+     ["-m", "services.bench_security", "--messages", "{messages}", "--duration-s", "15", "--runs", "{runs}"]),
 ]
 
 

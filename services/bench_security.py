@@ -1,6 +1,6 @@
 """Benchmark of the secured bus against the plain one, measured in one run (BENCHMARKS.md "Security").
 
-    nice .venv/bin/python -m services.bench_security --messages 500 --duration 15
+    nice .venv/bin/python -m services.bench_security --messages 500 --duration-s 15
 
 1. Plan latency agent -> router -> agent (bench_swarm.latency_s: encode, wire, router, decode) through a
    plain TCP router and through a router with TLS + client certificates + user/password + the
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m services.bench_security", description=__doc__.splitlines()[0])
     p.add_argument("--messages", type=int, default=500, help="plans per codec and bus for the latency (bounded)")
     p.add_argument("--gap-ms", type=float, default=2.0, help="pause between plans")
-    p.add_argument("--duration", type=float, default=15.0, help="simulated seconds of each swarm run")
+    p.add_argument("--duration-s", type=float, default=15.0, help="simulated seconds of each swarm run")
     p.add_argument("--runs", type=int, default=1, help="swarm runs per bus")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         init("benchsec", 4, creds, ["tls/localhost:7447"], days=1)
         started = time.monotonic()
         rows = latency_rows(creds, "benchsec", args.messages, args.gap_ms / 1000)
-        rows += ["", *swarm_rows(creds, args.duration, args.runs, Path(tmp) / "runs")]
+        rows += ["", *swarm_rows(creds, args.duration_s, args.runs, Path(tmp) / "runs")]
     rows += ["", f"({time.monotonic() - started:.0f} s.)"]
     print("\n".join(rows))
     return 0

@@ -1,6 +1,6 @@
 """The `dmpc` command: one entry point, a subcommand per job.
 
-    dmpc simulate --agents 4 --horizon 20 --duration 60 --out runs/demo
+    dmpc simulate --agents 4 --horizon 20 --duration-s 60 --out runs/demo
     dmpc plot runs/demo
 
 Subcommands that belong to a service live in that service (`services/<name>/main.py` has
@@ -35,6 +35,15 @@ SERVICE_COMMANDS = {
 }
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dmpc")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown (not installed)"
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # argparse prints usage + exits 2; we want one line
         raise UsageError(f"{self.prog}: {message}")
@@ -42,17 +51,25 @@ class _Parser(argparse.ArgumentParser):
 
 def parser() -> argparse.ArgumentParser:
     top = _Parser(prog="dmpc", description="Distributed MPC of robot formations with learned communication codecs.")
+    top.add_argument("--version", action="version", version=f"dmpc {_version()}")
     sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sim = sub.add_parser("simulate", help="run the closed loop in one process (agents, codec, channel, plant)")
     add_simulation_arguments(sim)
     sim.add_argument("--out", help="write summary.json and trajectory.csv into this folder")
     sim.add_argument("--plot", action="store_true", help="also draw the plots into --out")
-    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_progress_arguments(sim)
     plot = sub.add_parser("plot", help="draw trajectories and value function of a run folder (PNG)")
-    plot.add_argument("run_dir")
+    plot.add_argument("run_dir", help="a run folder of dmpc simulate or dmpc swarm")
     for name, (_, _, text) in SERVICE_COMMANDS.items():
         sub.add_parser(name, help=text, add_help=False)
     return top
+
+
+def add_progress_arguments(p: argparse.ArgumentParser) -> None:
+    """The --quiet / --progress flags (services.runs.add_progress_arguments)."""
+    from services.runs import add_progress_arguments as add
+
+    add(p)
 
 
 def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,20 +77,26 @@ def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", type=int, default=2, help="number of robots N (>= 2)")
     p.add_argument("--horizon", type=int, default=20, help="prediction horizon H (steps of 0.25 s)")
     p.add_argument("--iterations", type=int, default=3, help="iterations per time step p_bar")
-    p.add_argument("--duration", type=float, default=200.0, help="simulated time T_end in seconds")
+    p.add_argument("--duration-s", type=float, default=200.0, help="simulated time T_end in seconds")
     p.add_argument("--codec", default="none", help="codec name (see `dmpc codecs`)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed")
-    p.add_argument("--plant", default="kinematic", choices=["kinematic", "dynamic"])
+    p.add_argument("--plant", default="kinematic", choices=["kinematic", "dynamic"],
+                   help="kinematic: the controller's own model; dynamic: wheel-speed limits and actuator lag")
     p.add_argument("--channel", default="ideal", help="ideal | medium[:rate=BIT_S,overhead=S,loss=P,jitter=S,queue=S]")
     p.add_argument("--policy", default=None, choices=["sender-exact", "consistent"],
                    help="what an agent uses for its own candidate under a lossy codec (default: the codec's)")
-    p.add_argument("--direction", default="newton", choices=["newton", "gradient"])
-    p.add_argument("--combination", default="bold", choices=["bold", "safeguarded", "plain"])
+    p.add_argument("--direction", default="newton", choices=["newton", "gradient"],
+                   help="descent direction of the own step (docs/CONVERGENCE.md)")
+    p.add_argument("--combination", default="bold", choices=["bold", "safeguarded", "plain"],
+                   help="convex-step rule (docs/CONVERGENCE.md)")
     p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--version"]:
+        print(f"dmpc {_version()}")
+        return 0
     try:
         if argv and argv[0] in SERVICE_COMMANDS:
             module, function, _ = SERVICE_COMMANDS[argv[0]]

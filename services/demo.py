@@ -30,11 +30,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--in-process", action="store_true", help="run `dmpc simulate` instead of the swarm")
     ap.add_argument("--out", default="runs/demo")
-    ap.add_argument("--duration", default="60")
+    ap.add_argument("--duration-s", default="60", help="simulated seconds of the run")
     args = ap.parse_args(argv)
     codec = default_codec()
     out = Path(args.out)
-    flags = ["--agents", "4", "--horizon", "20", "--duration", args.duration, "--codec", codec, "--seed", "3", "--out", str(out)]
+    flags = ["--agents", "4", "--horizon", "20", "--duration-s", args.duration_s, "--codec", codec, "--seed", "3",
+             "--out", str(out)]
     swarm = not args.in_process
     if swarm:
         try:
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         except ModuleNotFoundError:
             print("demo: the swarm launcher is not there yet; running in-process", file=sys.stderr)
             swarm = False
-    rc = dmpc(["swarm", "--mode", "realtime", *flags] if swarm else ["simulate", "--plot", *flags])
+    rc = dmpc(["swarm", "--timing", "realtime", *flags] if swarm else ["simulate", "--plot", *flags])
     if rc:
         return rc
     if swarm:

@@ -255,7 +255,7 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--wait-s", type=float, default=180.0, help="longest wait for every agent to be healthy")
     for name, text in (("status", "state and health of every agent's container"), ("stop", "remove every agent's container")):
         s = sub.add_parser(name, help=text)
-        s.add_argument("fleet", type=Path)
+        s.add_argument("fleet", type=Path, help="fleet file (TOML)")
     return p
 
 

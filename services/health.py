@@ -61,7 +61,8 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dmpc health", description="exit 0 when a service is up")
     sub = p.add_subparsers(dest="what", required=True)
     m = sub.add_parser("metrics", help="the service's Prometheus endpoint answers")
-    m.add_argument("--port", type=int, default=int(os.environ.get("DMPC_METRICS_PORT", "9100")))
+    m.add_argument("--port", type=int, default=int(os.environ.get("DMPC_METRICS_PORT", "9100")),
+                   help="the service's Prometheus port (default DMPC_METRICS_PORT, else 9100)")
     z = sub.add_parser("zenoh", help="a Zenoh router answers (and, with --alive, a service is alive on it)")
     z.add_argument("--connect", default=os.environ.get("DMPC_CONNECT", "tcp/127.0.0.1:7447"),
                    help="endpoints, comma-separated (default DMPC_CONNECT)")

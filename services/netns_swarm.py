@@ -1,7 +1,7 @@
 """`python -m services.netns_swarm`: the realtime swarm on real, rate-limited links (needs root).
 
     .venv/bin/python -m services.netns_swarm --agents 4 --iterations 27 --codecs none shred lstm-fflh \
-        --rate 4mbit 3mbit off --duration 30 --out results/netns
+        --rate 4mbit 3mbit off --duration-s 30 --out results/netns
 
 Builds a private network of Linux network namespaces (all named `dmpcx-<tag>-...`), runs one realtime
 `dmpc swarm` per codec and rate across it, writes `<out>/netns.csv` and `<out>/netns.md`, and tears
@@ -499,7 +499,7 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", nargs="+", default=["4mbit", "3mbit", "off"], help="tc rates, e.g. 2mbit 500kbit; `off`: unshaped")
     p.add_argument("--burst", default="4kb", help="tbf bucket size")
     p.add_argument("--latency", default="50ms", help="tbf: longest a packet may wait before it is dropped")
-    p.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (realtime: wall seconds)")
+    p.add_argument("--duration-s", type=float, default=30.0, help="simulated seconds per run (realtime: wall seconds)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--nice", type=int, default=0, help="niceness of the swarm processes (e.g. -5)")
     p.add_argument("--models-fallback", default=str(QUICK_MODELS),
@@ -529,7 +529,7 @@ def cli(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _raise_interrupt)  # so the finally blocks tear the network down
     try:
-        rows = run(args.agents, args.iterations, tuple(args.codecs), tuple(args.rate), args.duration, Path(args.out),
+        rows = run(args.agents, args.iterations, tuple(args.codecs), tuple(args.rate), args.duration_s, Path(args.out),
                    args.horizon, args.seed, args.burst, args.latency, args.nice, Path(args.models_fallback),
                    log=lambda msg: print(msg, file=sys.stderr, flush=True))
     except KeyboardInterrupt:

@@ -232,7 +232,7 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     todo = [j for j in jobs if j.key not in done]
     print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go ({workers} workers)",
           file=sys.stderr)
-    progress = Progress(label)
+    progress = Progress(label, enabled=sys.stderr.isatty(), log_every_s=60.0)  # a bar, or a line a minute in a log
     started = time.time()
     parts = batches(todo, min(BATCH_SCENARIOS, max(1, math.ceil(len(todo) / max(workers, 1)))))
     total_cost, done_cost = sum(map(_cost, parts)) or 1.0, 0.0

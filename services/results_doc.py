@@ -213,11 +213,11 @@ def _netns(out_root: Path) -> str:
     table = out_root / "netns" / "netns.md"
     if not table.exists():
         return ("Not run: `sudo .venv/bin/python -m services.netns_swarm --agents 4 --iterations 27 --codecs none shred "
-                "lstm-fflh --rate 4mbit 3mbit off --duration 30 --out results/netns` (root, realtime, about 6 minutes).\n")
+                "lstm-fflh --rate 4mbit 3mbit off --duration-s 30 --out results/netns` (root, realtime, about 6 minutes).\n")
     text = table.read_text()
     lead = ("Run separately, as root and in realtime (`all` includes its latest table; docs/NETNS.md has the command and "
             "earlier repetitions): `sudo .venv/bin/python -m services.netns_swarm --agents 4 --iterations 27 --codecs none "
-            "shred lstm-fflh --rate 4mbit 3mbit off --duration 30 --out results/netns`. Runs last 30 s (the robots are "
+            "shred lstm-fflh --rate 4mbit 3mbit off --duration-s 30 --out results/netns`. Runs last 30 s (the robots are "
             "still on their way: compare info received, not the value function).\n")
     return lead + (text.split("\n", 1)[1] if text.startswith("# ") else text)
 

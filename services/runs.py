@@ -1,6 +1,6 @@
 """Run folders: `dmpc simulate` from flags to summary.json and trajectory.csv.
 
-    dmpc simulate --agents 3 --duration 30 --out runs/example && cat runs/example/summary.json
+    dmpc simulate --agents 3 --duration-s 30 --out runs/example && cat runs/example/summary.json
 
 summary.json holds the one JSON object `dmpc simulate` prints last; trajectory.csv has one row per
 step and robot: `step,time,agent,x,y,theta,v,omega,value` (pose at the start of the step, input
@@ -84,27 +84,47 @@ def read_run(run_dir: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 
 class Progress:
-    """A one-line progress bar on stderr with rate and ETA (silent when not wanted)."""
+    """A progress bar on stderr (tqdm) with rate and ETA; silent when not wanted (see progress_wanted)."""
 
-    def __init__(self, label: str, enabled: bool = True):
-        self.label, self.enabled = label, enabled
-        self.started = time.perf_counter()
-        self.last = 0.0
+    def __init__(self, label: str, enabled: bool = True, log_every_s: float | None = None):
+        self.label, self.enabled, self.log_every_s = label, enabled, log_every_s
+        self.bar = None
+        self.started = self.logged = time.monotonic()
 
     def __call__(self, done: int, total: int, value: float | None = None, work: float | None = None) -> None:
-        """Shows item done (0-based) of total; work: the fraction of the work done, if items differ in cost."""
-        now = time.perf_counter()
-        if not self.enabled or (now - self.last < 0.2 and done + 1 < total):
+        """Shows item done (0-based) of total; work: the fraction of the work done, if items differ in cost.
+        Without a bar but with log_every_s, writes a plain line that often (long jobs logging to a file)."""
+        if not self.enabled:
+            now = time.monotonic()
+            if self.log_every_s is not None and (now - self.logged >= self.log_every_s or done + 1 >= total):
+                self.logged = now
+                frac = (done + 1) / total if work is None else min(max(work, 1e-9), 1.0)
+                eta = (now - self.started) / max(frac, 1e-9) * (1 - frac)
+                print(f"{self.label}: {done + 1}/{total} ({100 * frac:.0f} % of the work), about {eta / 60:.0f} min to go",
+                      file=sys.stderr, flush=True)
             return
-        self.last = now
-        frac = (done + 1) / total if work is None else min(max(work, 1e-9), 1.0)
-        eta = (now - self.started) / frac * (1 - frac)
-        bar = "#" * int(30 * frac)
-        tail = f" J={value:.2e}" if value is not None else ""
-        sys.stderr.write(f"\r{self.label} [{bar:<30}] {done + 1}/{total} eta {eta:5.1f}s{tail}")
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=self.label, file=sys.stderr, mininterval=0.2, dynamic_ncols=True,
+                            bar_format="{desc} {bar} {n_fmt}/{total_fmt} [{elapsed}<{remaining}]{postfix}")
+        self.bar.n = done + 1 if work is None else round(min(max(work, 0.0), 1.0) * total, 3)
+        if value is not None:
+            self.bar.set_postfix_str(f"J={value:.2e}", refresh=False)
+        self.bar.refresh()
         if done + 1 >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            self.bar.close()
+
+
+def add_progress_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of every command with a progress bar: on by default only when stderr is a terminal."""
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--progress", action="store_true", help="a progress bar even when stderr is not a terminal")
+
+
+def progress_wanted(args: argparse.Namespace) -> bool:
+    """Returns whether to draw the progress bar: --progress, else a terminal on stderr and no --quiet."""
+    return bool(getattr(args, "progress", False)) or (sys.stderr.isatty() and not getattr(args, "quiet", False))
 
 
 def validated(args: argparse.Namespace):
@@ -115,8 +135,8 @@ def validated(args: argparse.Namespace):
         raise UsageError(f"dmpc: --horizon must be at least 1, got {args.horizon}")
     if args.iterations < 1:
         raise UsageError(f"dmpc: --iterations must be at least 1, got {args.iterations}")
-    if not args.duration > 0:
-        raise UsageError(f"dmpc: --duration must be positive, got {args.duration}")
+    if not args.duration_s > 0:
+        raise UsageError(f"dmpc: --duration-s must be positive, got {args.duration_s}")
     try:
         codec = make_codec(args.codec, models_dir=Path(args.models) if args.models else None)
     except CodecError as err:
@@ -137,11 +157,11 @@ def run_simulation(args: argparse.Namespace) -> dict:
     """Runs `dmpc simulate` and returns its summary; writes the run folder if --out is given."""
     scenario, solver, codec, channel = validated(args)
     size = plan_bytes(codec.name, codec.latent_size(args.horizon), codec.latent_dtype)
-    progress = Progress(f"simulate N={args.agents} {codec.name}", enabled=not args.quiet)
-    result = simulate(scenario, args.horizon, args.duration, solver, codec, channel, args.plant,
+    progress = Progress(f"simulate N={args.agents} {codec.name}", enabled=progress_wanted(args))
+    result = simulate(scenario, args.horizon, args.duration_s, solver, codec, channel, args.plant,
                       plan_bytes=lambda _: size, on_step=progress)
     summary = summary_dict(result, {"plan_bytes": size, "seed": args.seed, "plant": args.plant,
-                                    "channel": args.channel, "policy": solver.policy, "duration": args.duration})
+                                    "channel": args.channel, "policy": solver.policy, "duration": args.duration_s})
     if args.out:
         out = Path(args.out)
         write_run(out, result, summary)

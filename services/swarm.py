@@ -1,6 +1,6 @@
 """`dmpc swarm`: a local multi-process swarm on loopback that runs one scenario.
 
-    dmpc swarm --agents 4 --codec none --mode realtime --duration 20 --out runs/swarm-demo
+    dmpc swarm --agents 4 --codec none --timing realtime --duration-s 20 --out runs/swarm-demo
 
 Starts a Zenoh router (`python -m services.router`), the metrics service, N agents and the
 simulator as separate OS processes on 127.0.0.1 with free ports, shows progress on stderr, prints
@@ -271,26 +271,25 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
     validated(args)  # the same checks as `dmpc simulate`: agents, horizon, codec loads and fits
     out = Path(args.out) if args.out else Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     return SwarmOptions(agents=args.agents, horizon=args.horizon, iterations=args.iterations,
-                        duration_s=args.duration, codec=args.codec, seed=args.seed, plant=args.plant,
+                        duration_s=args.duration_s, codec=args.codec, seed=args.seed, plant=args.plant,
                         policy=args.policy, direction=args.direction, combination=args.combination,
-                        models=args.models, mode=args.mode, out=out, metrics=not args.no_metrics,
-                        sync_timeout_s=args.sync_timeout, log_level=args.log_level,
+                        models=args.models, mode=args.timing, out=out, metrics=not args.no_metrics,
+                        sync_timeout_s=args.sync_timeout_s, log_level=args.log_level,
                         secure=Path(args.secure) if args.secure else None)
 
 
 def parser() -> argparse.ArgumentParser:
-    from services.cli import _Parser, add_simulation_arguments
+    from services.cli import _Parser, add_progress_arguments, add_simulation_arguments
 
     p = _Parser(prog="dmpc swarm", description="Run one scenario on a local multi-process swarm (loopback).")
     add_simulation_arguments(p)
-    p.set_defaults(duration=20.0)
-    p.add_argument("--mode", default="sync", choices=["sync", "realtime"],
+    p.add_argument("--timing", default="sync", choices=["sync", "realtime"],
                    help="sync: barrier per iteration (same trajectory as dmpc simulate); realtime: a tick every dt")
     p.add_argument("--out", default=None, help="run folder (default runs/swarm-<time>)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_progress_arguments(p)
     p.add_argument("--plot", action="store_true", help="also draw the plots into the run folder (needs matplotlib)")
     p.add_argument("--no-metrics", action="store_true", help="no Prometheus endpoints")
-    p.add_argument("--sync-timeout", type=float, default=10.0, help="sync mode: longest wait for a plan, seconds")
+    p.add_argument("--sync-timeout-s", type=float, default=10.0, help="sync timing: longest wait for a plan, in seconds")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
                    help="log level of the services (their logs go to <out>/logs/)")
     p.add_argument("--secure", default=None, metavar="DIR",
@@ -302,7 +301,7 @@ def parser() -> argparse.ArgumentParser:
 def cli(argv: list[str] | None = None) -> int:
     """`dmpc swarm ...`: prints the summary line; returns the exit code."""
     from services.cli import UsageError
-    from services.runs import Progress
+    from services.runs import Progress, progress_wanted
 
     try:
         args = parser().parse_args(argv)
@@ -310,7 +309,7 @@ def cli(argv: list[str] | None = None) -> int:
     except UsageError as err:
         print(str(err), file=sys.stderr)
         return 2
-    progress = Progress(f"swarm N={options.agents} {options.codec} {options.mode}", enabled=not args.quiet)
+    progress = Progress(f"swarm N={options.agents} {options.codec} {options.mode}", enabled=progress_wanted(args))
     try:
         swarm = Swarm(options)
     except (OSError, ValueError, KeyError) as err:  # unreadable or unfitting --secure credentials

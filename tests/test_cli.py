@@ -14,7 +14,7 @@ def dmpc(*args, timeout=300):
 
 def test_simulate_output_files_round_trip(tmp_path):
     out = tmp_path / "run"
-    proc = dmpc("simulate", "--agents", "3", "--duration", "5", "--seed", "2", "--out", str(out), "--quiet")
+    proc = dmpc("simulate", "--agents", "3", "--duration-s", "5", "--seed", "2", "--out", str(out), "--quiet")
     assert proc.returncode == 0, proc.stderr
     printed = json.loads(proc.stdout.strip().splitlines()[-1])
     summary, cols = read_run(out)
@@ -34,7 +34,7 @@ def test_simulate_output_files_round_trip(tmp_path):
 
 def test_plot_draws_a_png(tmp_path):
     out = tmp_path / "run"
-    assert dmpc("simulate", "--duration", "3", "--out", str(out), "--quiet").returncode == 0
+    assert dmpc("simulate", "--duration-s", "3", "--out", str(out), "--quiet").returncode == 0
     proc = dmpc("plot", str(out))
     assert proc.returncode == 0, proc.stderr
     png = out / "run.png"
@@ -73,3 +73,54 @@ def test_the_torch_blocker_is_effective():
     proc = subprocess.run([sys.executable, "-c", NO_TORCH, "train", "build", "--quick", "--out", "/nonexistent/x"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "torch" in proc.stderr
+
+
+def _undocumented(p, where: str) -> list[str]:
+    import argparse
+
+    missing = []
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                missing += _undocumented(sub, f"{where} {name}")
+        elif not isinstance(action, argparse._HelpAction | argparse._VersionAction) and not (action.help or "").strip():
+            missing.append(f"{where}: {action.option_strings or action.dest}")
+    return missing
+
+
+def test_every_option_has_help_text():
+    import importlib
+
+    from services.cli import parser
+
+    missing = _undocumented(parser(), "dmpc")
+    for module in ("services.router", "services.health", "services.dashboard", "services.fleet", "services.secure",
+                   "services.swarm"):
+        missing += _undocumented(importlib.import_module(module).parser(), module)
+    for module, name in (("services.agent.config", "AgentConfig"), ("services.simulator.config", "SimulatorConfig"),
+                         ("services.metrics.config", "MetricsConfig"), ("services.codec_trainer.config", "ServeConfig")):
+        model = getattr(importlib.import_module(module), name)
+        missing += [f"{name}.{field}" for field, info in model.model_fields.items() if not info.description]
+    assert missing == []
+
+
+def test_version_and_one_vocabulary_for_timing_and_seconds():
+    proc = dmpc("--version")
+    assert proc.returncode == 0 and proc.stdout.startswith("dmpc ")
+    from services.cli import parser
+    from services.swarm import parser as swarm_parser
+
+    flags = {s for a in swarm_parser()._actions for s in a.option_strings}
+    assert "--timing" in flags and "--mode" not in flags  # --mode is the Zenoh session mode elsewhere
+    assert {"--duration-s", "--sync-timeout-s"} <= flags and "--duration" not in flags
+    simulate = parser()._subparsers._group_actions[0].choices["simulate"]
+    assert "--duration-s" in {s for a in simulate._actions for s in a.option_strings}
+    assert swarm_parser().get_default("duration_s") == simulate.get_default("duration_s") == 200.0
+
+
+def test_progress_bar_stays_quiet_when_stderr_is_not_a_terminal(tmp_path):
+    quiet = dmpc("simulate", "--agents", "2", "--duration-s", "2")
+    asked = dmpc("simulate", "--agents", "2", "--duration-s", "2", "--progress")
+    assert quiet.returncode == asked.returncode == 0
+    assert "\r" not in quiet.stderr and "simulate N=2" not in quiet.stderr
+    assert "8/8" in asked.stderr

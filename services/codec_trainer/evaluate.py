@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--agents", default="2,3,4")
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--policies", default="sender-exact")
-    p.add_argument("--duration", type=float, default=200.0)
+    p.add_argument("--duration-s", type=float, default=200.0, help="simulated time T_end in seconds")
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--results", type=Path, default=RESULTS)
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         print(validation_mse(args.work, args.codecs.split(",")))
         return 0
     study(args.codecs.split(","), [int(n) for n in args.agents.split(",")], args.seeds, args.policies.split(","),
-          args.duration, args.horizon, args.workers, args.results)
+          args.duration_s, args.horizon, args.workers, args.results)
     return 0
 
 
