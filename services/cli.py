@@ -31,7 +31,7 @@ SERVICE_COMMANDS = {
     "fleet": ("services.fleet", "main", "start, check and stop the agents of a fleet file on their Docker hosts (Pis)"),
     "secure": ("services.secure", "main", "write the credentials of a secured swarm (CA, certificates, Zenoh configs)"),
     "swarm": ("services.swarm", "cli", "start a local multi-process swarm and run one scenario"),
-    "reproduce": ("services.reproduce", "cli", "reproduce the paper's tables and figures"),
+    "reproduce": ("services.results_doc", "cli", "reproduce the paper's tables and figures"),
 }
 
 
@@ -106,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
             from services.runs import run_simulation
 
             summary = run_simulation(args)
+            if args.out and args.plot:
+                from services.plots import plot_run
+
+                summary["plots"] = [str(p) for p in plot_run(args.out)]
             print(json.dumps(summary))
             return 0
         if args.command == "plot":

@@ -255,12 +255,10 @@ def main(argv: list[str] | None = None) -> int:
             result["arm64"] = arm64_phase(env)
         compose("down", "-v", "--remove-orphans")
         result["fleet"] = fleet_phase(secrets_dir)
-        leftovers = subprocess.run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={PROJECT}"],
-                                   capture_output=True, text=True).stdout.split()
-        leftovers += subprocess.run(["docker", "volume", "ls", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}"],
-                                    capture_output=True, text=True).stdout.split()
-        leftovers += subprocess.run(["docker", "network", "ls", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}"],
-                                    capture_output=True, text=True).stdout.split()
+        label = f"label=com.docker.compose.project={PROJECT}"
+        leftovers = [ident for listing in (["ps", "-aq"], ["volume", "ls", "-q"], ["network", "ls", "-q"])
+                     for ident in subprocess.run(["docker", *listing, "--filter", label], capture_output=True,
+                                                 text=True).stdout.split()]
         if leftovers:
             raise E2EError(f"docker compose down left {leftovers}")
         result["down_clean"] = True

@@ -492,19 +492,23 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
     return _write_table(out_dir / name, header, rows, name)
 
 
-def cli(argv: list[str]) -> int:
+def parser() -> argparse.ArgumentParser:
+    """Returns the parser of `dmpc reproduce`."""
     ap = argparse.ArgumentParser(prog="dmpc reproduce", description=__doc__.splitlines()[0])
     ap.add_argument("name", help=" | ".join((*EXPERIMENTS, "all")))
     ap.add_argument("--scenarios", type=int, default=None, help="cap on scenarios per table cell (default: the paper's)")
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
     ap.add_argument("--agents", type=int, nargs="+", default=None, help="only these formation sizes N")
-    ap.add_argument("--workers", type=int, default=max(mp.cpu_count(), 1))
-    ap.add_argument("--out", default=str(ROOT / "results"))
+    ap.add_argument("--workers", type=int, default=max(mp.cpu_count(), 1), help="processes (default: every core)")
+    ap.add_argument("--out", default=str(ROOT / "results"), help="folder of the records, tables and figures")
     ap.add_argument("--docs", default=str(ROOT / "docs" / "RESULTS.md"), help="where `all` writes its report")
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as err:
-        return int(err.code or 0) and 2
+    return ap
+
+
+def run(args: argparse.Namespace) -> dict[str, tuple[list[dict], str]]:
+    """Returns {experiment: (records, Markdown)} after running what is missing of the experiments `args` name and
+    writing their tables and figures; raises UsageError for a bad name or cap. (`dmpc reproduce` is
+    services.results_doc.cli, which writes docs/RESULTS.md on top of this for `all`.)"""
     names = EXPERIMENTS if args.name == "all" else (args.name,)
     if any(n not in EXPERIMENTS for n in names):
         raise UsageError(f"dmpc reproduce: unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)} or all")
@@ -517,10 +521,4 @@ def cli(argv: list[str]) -> int:
         records = run_jobs(jobs, out / "runs.jsonl", args.workers, name)
         sections[name] = (records, report(name, records, out))
         print(f"{name}: tables and figure in {out}/", file=sys.stderr)
-    if args.name == "all":
-        from services import results_doc
-
-        command = "dmpc reproduce all" + (f" --scenarios {args.scenarios}" if args.scenarios else "")
-        results_doc.write(sections, command, Path(args.out), Path(args.docs))
-        print(f"all: report in {args.docs}", file=sys.stderr)
-    return 0
+    return sections

@@ -13,12 +13,14 @@ import json
 import os
 import platform
 import shutil
+import sys
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
+from services import reproduce
 from services.reproduce import (
     CHANNEL,
     HORIZONS,
@@ -279,3 +281,16 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
     docs.write_text(text)
     return text
 
+
+def cli(argv: list[str]) -> int:
+    """`dmpc reproduce NAME|all ...`: runs the experiments (services.reproduce.run); `all` also writes docs/RESULTS.md."""
+    try:
+        args = reproduce.parser().parse_args(argv)
+    except SystemExit as err:
+        return int(err.code or 0) and 2
+    sections = reproduce.run(args)
+    if args.name == "all":
+        command = "dmpc reproduce all" + (f" --scenarios {args.scenarios}" if args.scenarios else "")
+        write(sections, command, Path(args.out), Path(args.docs))
+        print(f"all: report in {args.docs}", file=sys.stderr)
+    return 0

@@ -165,8 +165,4 @@ def run_simulation(args: argparse.Namespace) -> dict:
     if args.out:
         out = Path(args.out)
         write_run(out, result, summary)
-        if args.plot:
-            from services.plots import plot_run
-
-            summary["plots"] = [str(p) for p in plot_run(out)]
     return summary

@@ -33,35 +33,29 @@ import secrets
 import sys
 from pathlib import Path
 
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
 from schemas.keys import check_name
 from schemas.policy import access_control, service_names
 
 DEFAULT_ROUTER = "tls/localhost:7447"
 
 
-def _x509():
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    return x509, hashes, serialization, ec, ExtendedKeyUsageOID, NameOID
-
-
 def _pem_key(key) -> bytes:
-    _, _, serialization, *_ = _x509()
     return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                              serialization.NoEncryption())
 
 
 def _pem_cert(cert) -> bytes:
-    _, _, serialization, *_ = _x509()
     return cert.public_bytes(serialization.Encoding.PEM)
 
 
 def make_ca(swarm: str, days: int):
     """Returns (key, certificate) of a self-signed CA for the swarm (EC P-256)."""
-    x509, hashes, _, ec, _, NameOID = _x509()
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"dmpc {swarm} CA")])
     now = dt.datetime.now(dt.UTC)
@@ -79,7 +73,6 @@ def make_ca(swarm: str, days: int):
 def issue(ca_key, ca_cert, common_name: str, days: int, server_names: list[str] | None = None):
     """Returns (key, certificate) signed by the CA: a server certificate for `server_names` (DNS names or IPs),
     else a client certificate whose common name is the service's identity."""
-    x509, hashes, _, ec, EKU, NameOID = _x509()
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.UTC)
     builder = (x509.CertificateBuilder()
@@ -95,9 +88,9 @@ def issue(ca_key, ca_cert, common_name: str, days: int, server_names: list[str] 
             except ValueError:
                 sans.append(x509.DNSName(name))
         builder = (builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
-                   .add_extension(x509.ExtendedKeyUsage([EKU.SERVER_AUTH]), critical=False))
+                   .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False))
     else:
-        builder = builder.add_extension(x509.ExtendedKeyUsage([EKU.CLIENT_AUTH]), critical=False)
+        builder = builder.add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
     return key, builder.sign(ca_key, hashes.SHA256())
 
 
@@ -164,8 +157,6 @@ def init(swarm: str, agents: int, out: Path, routers: list[str], days: int = 365
     """Returns {file: purpose} after writing every credential of the swarm into `out`: with `models`, also a copy of
     those codec bundles signed by the swarm's key (out/models, what a secured codec server serves); with `owner`
     (uid, gid), every file is chowned to it (the containers' user, 10001, reads them)."""
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-
     check_name(swarm)
     if agents < 2:
         raise ValueError(f"--agents must be at least 2, got {agents}")
@@ -196,7 +187,6 @@ def init(swarm: str, agents: int, out: Path, routers: list[str], days: int = 365
         written[f"clients/{name}.json5"] = f"{name}'s client config"
     _write(out / "users.txt", "\n".join(users) + "\n", secret=True)
     signing = Ed25519PrivateKey.generate()
-    _, _, serialization, *_ = _x509()
     _write(out / "codec-signing.key", _pem_key(signing), secret=True)
     _write(out / "codec-signing.pub", signing.public_key().public_bytes(
         serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo), secret=False)

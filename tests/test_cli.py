@@ -95,7 +95,7 @@ def test_every_option_has_help_text():
 
     missing = _undocumented(parser(), "dmpc")
     for module in ("services.router", "services.health", "services.dashboard", "services.fleet", "services.secure",
-                   "services.swarm"):
+                   "services.swarm", "services.reproduce"):
         missing += _undocumented(importlib.import_module(module).parser(), module)
     for module, name in (("services.agent.config", "AgentConfig"), ("services.simulator.config", "SimulatorConfig"),
                          ("services.metrics.config", "MetricsConfig"), ("services.codec_trainer.config", "ServeConfig")):

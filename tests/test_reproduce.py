@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from services import reproduce
+from services import reproduce, results_doc
 from services.reproduce import CHANNEL, T_END_S, VARIABLE_H, Job, jobs_for, report, run_batch, run_jobs
 
 
@@ -48,7 +48,7 @@ def test_unknown_experiment_is_a_usage_error():
     with pytest.raises(UsageError, match="unknown experiment"):
         jobs_for("table-h99", 1, None)
     with pytest.raises(UsageError, match="--scenarios"):
-        reproduce.cli(["table-h20", "--scenarios", "0"])
+        results_doc.cli(["table-h20", "--scenarios", "0"])
 
 
 def test_a_rerun_continues_where_the_last_one_stopped(tmp_path, capsys):

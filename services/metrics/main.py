@@ -143,13 +143,13 @@ class MetricsNode:
             SWARM_INFO_RECEIVED.labels(*self.ids).set(in_time / expected if expected else 1.0)
 
     def _relabel(self, codec: str) -> None:
-        """Returns nothing; moves the swarm's gauges to the series of `codec` (the old codec's series go)."""
+        """Returns nothing; moves the swarm's gauges to the series of `codec` (the old codec's series go; the caller
+        sets the agents' series again)."""
         if codec == self.ids[1]:
             return
         for gauge in GAUGES:
             gauge.clear()
         self.ids = (self.config.swarm, codec)
-        self._agents_up()
 
     def _agents_up(self) -> None:
         """Returns nothing; sets the alive count and one up/down series per known agent."""
