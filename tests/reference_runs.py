@@ -1,0 +1,82 @@
+"""Closed-loop runs recorded before the one-algorithm refactor (issue 12): the safety net it is checked against.
+
+    .venv/bin/python -m tests.reference_runs --write tests/data/reference_runs.npz   # record (today's code)
+    .venv/bin/python -m pytest tests/test_reference_runs.py -q                      # compare
+
+Each case runs `simulate` and `simulate_batch`; both must give the recorded poses, inputs and value
+function bit for bit on the machine that recorded them (BLAS and CPU in `fingerprint`), and within
+1e-7 elsewhere, where a different LAPACK kernel may round differently.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from dmpc.agent import SolverConfig
+from dmpc.batch import simulate_batch
+from dmpc.channel import parse_channel
+from dmpc.closed_loop import simulate
+from dmpc.codec import make_codec
+from dmpc.scenarios import test_scenario
+
+MEDIUM = "medium:rate=1e6,overhead=4e-4,loss=0.05"
+# name: (agents, seeds, seconds, codec, channel, plant, solver settings)
+CASES = {
+    "none-n2": (2, (0, 1), 15.0, "none", None, "kinematic", {}),
+    "none-n4": (4, (0,), 10.0, "none", None, "kinematic", {}),
+    "dct10-n3": (3, (2,), 10.0, "dct10", None, "kinematic", {}),
+    "dct10-consistent-n3": (3, (3,), 10.0, "dct10", None, "kinematic", {"policy": "consistent"}),
+    "shred-n3": (3, (0,), 8.0, "shred", None, "kinematic", {"policy": "consistent"}),
+    "medium-n4": (4, (1,), 8.0, "dct10", MEDIUM, "kinematic", {}),
+    "gradient-plain-n2": (2, (4,), 6.0, "none", None, "kinematic", {"direction": "gradient", "combination": "plain"}),
+    "safeguarded-shift-n3": (3, (5,), 6.0, "none", None, "kinematic",
+                             {"combination": "safeguarded", "shift_floor": 1e-6, "shift_margin": 0.5}),
+    "dynamic-n2": (2, (6,), 10.0, "none", None, "dynamic", {"iterations_per_step": 5}),
+}
+FIELDS = ("poses", "inputs", "values")
+
+
+def fingerprint() -> str:
+    """Returns what decides the rounding of a run here: CPU model, machine, numpy and its BLAS."""
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else ""
+    blas = np.show_config(mode="dicts").get("Build Dependencies", {}).get("blas", {})
+    return f"{cpu}|{platform.machine()}|numpy {np.__version__}|{blas.get('name')} {blas.get('version')}"
+
+
+def run_case(name: str, engine: str) -> dict[str, np.ndarray]:
+    """Returns {seed-field: array} of case `name` run by `simulate` or `simulate_batch`."""
+    agents, seeds, seconds, codec_name, channel, plant, settings = CASES[name]
+    codec, solver = make_codec(codec_name), SolverConfig(**settings)
+    scenarios = [test_scenario(agents, seed) for seed in seeds]
+    channels = [parse_channel(channel, seed=seed) for seed in seeds] if channel else None
+    if engine == "simulate":
+        runs = [simulate(sc, 20, seconds, solver, codec, channels[k] if channels else None, plant=plant)
+                for k, sc in enumerate(scenarios)]
+    else:
+        runs = simulate_batch(scenarios, 20, seconds, solver, codec, channels, plant=plant)
+    out = {}
+    for seed, run in zip(seeds, runs, strict=True):
+        for field in FIELDS:
+            out[f"{name}/{seed}/{field}"] = getattr(run, field)
+        out[f"{name}/{seed}/in_time"] = run.outcomes.in_time
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--write", type=Path, required=True, help="npz file to write the simulate runs to")
+    args = ap.parse_args()
+    arrays = {}
+    for name in CASES:
+        arrays.update(run_case(name, "simulate"))
+        print(name, flush=True)
+    np.savez_compressed(args.write, fingerprint=np.array(fingerprint()), **arrays)
+
+
+if __name__ == "__main__":
+    main()
