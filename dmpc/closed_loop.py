@@ -22,49 +22,11 @@ import numpy as np
 from dmpc.agent import Agent, SolverConfig
 from dmpc.channel import IdealChannel
 from dmpc.codec import Codec, CodecError, IdentityCodec
+from dmpc.exchange import Exchange, Outcomes
 from dmpc.formation import DT_S, InputBox, y_error_m
 from dmpc.plant import make_plant
 from dmpc.problem import FormationProblem
 from dmpc.scenarios import Scenario
-
-
-@dataclass
-class PlanBook:
-    """What one receiver holds of each peer: the newest plan and when it was meant for (t, p)."""
-
-    plans: dict[int, tuple[int, int, np.ndarray]] = field(default_factory=dict)
-
-    def put(self, peer: int, t: int, p: int, plan: np.ndarray) -> None:
-        old = self.plans.get(peer)
-        if old is None or (t, p) >= old[:2]:
-            self.plans[peer] = (t, p, plan)
-
-    def best(self, t: int) -> dict[int, np.ndarray]:
-        """Returns the best plan of every peer for step t: newest first, older ones shifted to t."""
-        out = {}
-        for peer, (tp, _, plan) in self.plans.items():
-            steps = min(max(t - tp, 0), len(plan))
-            out[peer] = np.concatenate([plan[steps:], np.repeat(plan[-1:], steps, axis=0)]) if steps else plan
-        return out
-
-
-@dataclass
-class Outcomes:
-    """Counts of plans per receiver, by outcome (the same names as the swarm's metrics)."""
-
-    expected: np.ndarray  # (N,)
-    in_time: np.ndarray
-    late: np.ndarray
-    invalid: np.ndarray
-    republished: int = 0
-    dropped: int = 0
-
-    @classmethod
-    def zeros(cls, n: int) -> Outcomes:
-        return cls(*(np.zeros(n, dtype=int) for _ in range(4)))
-
-    def info_received(self) -> np.ndarray:
-        return np.where(self.expected > 0, self.in_time / np.maximum(self.expected, 1), 1.0)
 
 
 @dataclass
@@ -108,20 +70,18 @@ def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, s
     """
     solver = solver or SolverConfig()
     codec = codec or IdentityCodec(box)
-    channel = channel or IdealChannel()
     n = scenario.agents
     if not codec.supports(horizon):
         raise CodecError(f"codec {codec.name} does not support horizon {horizon}")
     problem = FormationProblem(n, horizon, box=box or InputBox())
     agents = [Agent(i, problem, scenario.goal, scenario.formation, solver) for i in range(n)]
-    books = [PlanBook() for _ in range(n)]
     world = make_plant(plant, scenario.initial)
     steps = math.ceil(round(duration_s / DT_S, 9))
     size = plan_bytes(codec.latent_size(horizon)) if plan_bytes else 8 * codec.latent_size(horizon)
-    budget_s = DT_S / solver.iterations_per_step
-    outcomes = Outcomes.zeros(n)
+    # One message at a time (codec_batch=False), as the swarm's agents send them, so both give the same numbers.
+    exchange = Exchange(1, n, horizon, codec, [channel or IdealChannel()], solver.policy, size,
+                        DT_S / solver.iterations_per_step, codec_batch=False)
     poses_log, inputs_log, values = np.zeros((steps, n, 3)), np.zeros((steps, n, 2)), np.zeros(steps)
-    late: list[tuple[int, int, int, int, np.ndarray]] = []  # (receiver, sender, t, p, plan) for next iteration
     started = time.perf_counter()
     for t in range(steps):
         poses = world.poses.copy()
@@ -132,60 +92,22 @@ def simulate(scenario: Scenario, horizon: int = 20, duration_s: float = 200.0, s
             if record:
                 record(t, p, agents[0].iterate[0].copy())
             proposals = np.stack([agent.propose() for agent in agents])
-            # One message at a time, as the swarm's agents do, so both give the same numbers.
-            latents = [codec.encode(plan[None]) for plan in proposals]
-            rebuilt, valid = _decode_each(codec, latents, horizon)
-            delivery = channel.deliver(t, p, [size] * n, budget_s)
-            outcomes.republished += delivery.republished
-            outcomes.dropped += delivery.dropped
-            for r, s, tp, pp, plan in late:
-                books[r].put(s, tp, pp, plan)
-            late = []
-            for r in range(n):
-                for s in range(n):
-                    if r == s:
-                        continue
-                    outcomes.expected[r] += 1
-                    if not (delivery.in_time[r, s] or delivery.late[r, s]):
-                        continue
-                    if not valid[s]:
-                        outcomes.invalid[r] += 1
-                    elif delivery.in_time[r, s]:
-                        outcomes.in_time[r] += 1
-                        books[r].put(s, t, p, rebuilt[s])
-                    else:
-                        outcomes.late[r] += 1
-                        late.append((r, s, t, p, rebuilt[s]))
-            for i, agent in enumerate(agents):
-                received = books[i].best(t)
-                own = rebuilt[i] if solver.policy == "consistent" and valid[i] else proposals[i]
-                received[i] = own
-                agent.combine(received)
+            views = np.stack([agent.iterate for agent in agents])
+            received = exchange(t, p, proposals[None], views[None])[0]  # encode, channel, decode, best information
+            for agent, candidates in zip(agents, received, strict=True):
+                agent.combine(dict(enumerate(candidates)))
         if record:
             record(t, solver.iterations_per_step, agents[0].iterate[0].copy())
         values[t] = agents[0].value_function
-        inputs = np.stack([agent.applied_input() for agent in agents])
-        inputs_log[t] = inputs
-        world.step(inputs)
+        inputs_log[t] = [agent.applied_input() for agent in agents]
+        world.step(inputs_log[t].copy())
         for agent in agents:
             agent.end_step()
         if on_step:
             on_step(t, steps, values[t])
     return SimulationResult(scenario, horizon, solver.iterations_per_step, codec.name, poses_log, inputs_log,
-                            values, world.poses.copy(), outcomes, time.perf_counter() - started,
+                            values, world.poses.copy(), exchange.outcomes[0], time.perf_counter() - started,
                             dict(agents[0].weight_counts))
-
-
-def _decode_each(codec: Codec, latents: list[np.ndarray], horizon: int):
-    rebuilt = np.zeros((len(latents), horizon, 2))
-    valid = np.zeros(len(latents), dtype=bool)
-    for s, lat in enumerate(latents):
-        try:
-            rebuilt[s] = codec.decode(lat, horizon)[0]
-            valid[s] = True
-        except CodecError:
-            pass
-    return rebuilt, valid
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The common optimal control problem J(z(t), u(.|t)) and its own-block derivatives.
 
-    python -c "from dmpc.problem import *; p = FormationProblem(4, 20); print(p)"
+    python -c "from dmpc.problem import warm_up; warm_up(4, 20)"   # compile the kernels of N = 4, H = 20
 
 Agent i needs, per iteration, J with the others' inputs held fixed, its gradient and its Hessian
 with respect to its own block u_i (2H numbers). Differentiating the full cost costs O(N) work per
@@ -12,6 +12,7 @@ about the own robot's current contribution, so no large numbers cancel near conv
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from functools import cache
 
@@ -106,22 +107,118 @@ def _own_cost_sx(horizon: int, w: CostWeights, dt: float):
     return [z0, u, p, goal, form, n], cost
 
 
+CHUNKS = (64, 8, 1)  # columns per native call; a count is split greedily into these
+VALUE_CHUNKS = (256, *CHUNKS)  # the cheap value functions: fewer calls, less Python per column
+FEW_CHUNKS = (2, 1)  # own_trials: the line search of one agent or two (dmpc.agent.FEW_ROWS)
+
+
+class Mapped:
+    """fn over K column blocks of every input: `f(*blocks) -> list of blocks`, compiled per chunk size.
+
+    A block stack is a C-ordered array (K, cols, rows): the transposed (rows, cols) blocks, which
+    is exactly the memory of the column-major (rows, K cols) buffer the compiled code reads. One
+    agent (K = 1) and a batch of S N agents call the same functions, so they round the same way.
+    """
+
+    def __init__(self, fn: ca.Function, chunks: tuple[int, ...] = CHUNKS):
+        self.fn, self.chunks = fn, chunks
+        self._out_shapes = [(fn.size2_out(i), fn.size1_out(i)) for i in range(fn.n_out())]
+        self._compiled: dict[int, Compiled] = {}
+        self.seconds, self.columns = 0.0, 0  # in the native calls (with their buffer copies), for benchmarks
+
+    def get(self, size: int) -> Compiled:
+        """Returns the compiled function of `size` column blocks (compiling or loading it the first time)."""
+        if size not in self._compiled:
+            fn = self.fn
+            if size > 1:
+                ins = [ca.MX.sym(fn.name_in(i), fn.size1_in(i), fn.size2_in(i) * size) for i in range(fn.n_in())]
+                fn = ca.Function(f"{fn.name()}_k{size}", ins, fn.map(size).call(ins))
+            self._compiled[size] = Compiled(fn)
+        return self._compiled[size]
+
+    def __call__(self, *blocks: np.ndarray) -> list[np.ndarray]:
+        k_all = len(blocks[0])
+        outs = [np.empty((k_all, *shape)) for shape in self._out_shapes]
+        k = 0
+        while k < k_all:
+            take = k_all - k
+            size = next(s for s in self.chunks if s <= take)
+            if size == 1 < take:  # one call padded with copies of the last block beats several single ones
+                size = self.chunks[-2]
+            take = min(take, size)
+            args = []
+            for b in blocks:
+                part = b[k : k + take]
+                if take < size:
+                    part = np.concatenate([part, np.repeat(part[-1:], size - take, axis=0)])
+                args.append(part.reshape(size * b.shape[1], b.shape[2]).T)
+            fn = self.get(size)
+            started = time.perf_counter()
+            results = fn(*args)
+            self.seconds += time.perf_counter() - started
+            for out, res in zip(outs, results, strict=True):
+                out[k : k + take] = res.T.reshape(size, *out.shape[1:])[:take]
+            k += take
+        self.columns += k_all
+        return outs
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """The native functions of J for N agents and horizon H, each mapped over column blocks."""
+
+    others: Mapped  # (z (3, N) own first, U (2H, N), goal (3), form (2, N)) -> summary (12, H)
+    own_derivs: Mapped  # (z0 (3), u (2H), summary, goal, form (2), n) -> J, grad (2H), Hessian (2H, 2H)
+    own_value: Mapped  # same inputs -> J
+    own_trials: Mapped  # own_value of TRIALS own blocks u (2H, TRIALS), the other inputs shared -> J (1, TRIALS)
+    value: Mapped  # (z (3, N), U (2H, N), goal, form (2, N)) -> J
+
+    def all(self) -> tuple[Mapped, ...]:
+        return self.others, self.own_derivs, self.own_value, self.own_trials, self.value
+
+
+DEFAULT_WEIGHTS = CostWeights()
+
+
 @cache
-def _own_functions(horizon: int, w: CostWeights, dt: float):
-    args, cost = _own_cost_sx(horizon, w, dt)
+def kernels(agents: int, horizon: int, weights: CostWeights = DEFAULT_WEIGHTS, dt: float = DT_S) -> Kernels:
+    """Returns the compiled functions of J (one set per process and size; shared by every agent of it)."""
+    args, cost = _own_cost_sx(horizon, weights, dt)
     hess, grad = ca.hessian(cost, args[1])
     derivs = ca.Function(f"own_derivs_h{horizon}", args, [cost, grad, hess])
     value = ca.Function(f"own_value_h{horizon}", args, [cost])
-    return Compiled(derivs), Compiled(_batched(value, 1, TRIALS))
+    ins = [ca.MX.sym(derivs.name_in(i), *derivs.sparsity_in(i).shape) for i in range(derivs.n_in())]
+    c, g, h = derivs(*ins)
+    # Dense, so it is written straight into its buffer; transposed, so a block stack reads H[k, i, j].
+    dense = ca.Function(f"batch_own_derivs_h{horizon}", ins, [c, g, ca.densify(h).T])
+    oargs, summary = _others_sx(agents, horizon, weights, dt)
+    others = ca.Function(f"others_n{agents}_h{horizon}", oargs, [summary])
+    fargs, full = _full_cost_sx(agents, horizon, weights, dt)
+    team = ca.Function(f"value_n{agents}_h{horizon}", fargs, [full])
+    vins = [ca.MX.sym(value.name_in(i), *value.sparsity_in(i).shape) for i in range(value.n_in())]
+    vins[1] = ca.MX.sym("u", 2 * horizon, TRIALS)
+    trials = ca.Function(f"own_trials_h{horizon}", vins, [value.map(TRIALS)(*vins)])
+    return Kernels(Mapped(others), Mapped(dense), Mapped(value, VALUE_CHUNKS), Mapped(trials, FEW_CHUNKS),
+                   Mapped(team, VALUE_CHUNKS))
 
 
-@cache
-def _team_functions(agents: int, horizon: int, w: CostWeights, dt: float, batch: int):
-    args, summary = _others_sx(agents, horizon, w, dt)
-    others = ca.Function(f"others_n{agents}_h{horizon}", args, [summary])
-    args, cost = _full_cost_sx(agents, horizon, w, dt)
-    value = ca.Function(f"value_n{agents}_h{horizon}", args, [cost])
-    return Compiled(others), Compiled(value), Compiled(_batched(value, 1, batch))
+def warm_up(agents: int, horizon: int = 20) -> None:
+    """Compiles (first time) and loads every chunk size of the functions for N agents, so timings exclude it
+    (and an image build leaves them in the cache: see Dockerfile, stage `kernels`)."""
+    for mapped in kernels(agents, horizon).all():
+        for size in mapped.chunks:
+            mapped.get(size)
+
+
+def kernel_seconds(agents: int, horizon: int = 20) -> dict[str, tuple[float, int]]:
+    """Returns {kernel: (seconds, columns)} spent so far in this process's mapped functions for N agents."""
+    return {m.fn.name(): (m.seconds, m.columns) for m in kernels(agents, horizon).all()}
+
+
+def kernel_instructions(agents: int, horizon: int = 20) -> dict[str, int]:
+    """Returns {kernel: scalar instructions per column} of the mapped functions for N agents."""
+    return {m.fn.name(): (m.fn if m.fn.is_a("SXFunction") else m.fn.expand()).n_instructions()
+            for m in kernels(agents, horizon).all()}
 
 
 @dataclass(frozen=True)
@@ -139,7 +236,8 @@ class FormationProblem:
     """J for N robots with horizon H, and what an agent needs to descend on its own block.
 
     Plans are arrays (N, H, 2) of (v, omega); poses (N, 3); goal the centre pose (3,);
-    formation (N, 2) desired offsets in the goal frame.
+    formation (N, 2) desired offsets in the goal frame. `kernels` are the compiled functions that
+    dmpc.agent's steps call for one agent or for many.
     """
 
     agents: int
@@ -153,53 +251,31 @@ class FormationProblem:
             raise ValueError(f"a formation needs at least 2 agents, got {self.agents}")
         if self.horizon < 1:
             raise ValueError(f"the horizon must be at least 1, got {self.horizon}")
-        self._own, self._own_trials = _own_functions(self.horizon, self.weights, self.dt)
-        self.batch = self.agents + 4  # candidates per convex step, see dmpc.agent
-        self._others, self._value, self._values = _team_functions(
-            self.agents, self.horizon, self.weights, self.dt, self.batch
-        )
+        self.kernels = kernels(self.agents, self.horizon, self.weights, self.dt)
 
     def value(self, poses: np.ndarray, plans: np.ndarray, goal: np.ndarray, formation: np.ndarray) -> float:
         """Returns J(z, u) for poses (N, 3) and plans (N, H, 2)."""
-        return float(self._value(poses.T, _columns(plans), goal, formation.T)[0][0, 0])
+        return float(self.values(poses, plans[None], goal, formation)[0])
 
     def values(self, poses, plans_batch: np.ndarray, goal, formation) -> np.ndarray:
-        """Returns J for each of up to `batch` plan sets (K, N, H, 2), in one call."""
-        k = len(plans_batch)
-        if k > self.batch:
-            return np.concatenate([self.values(poses, plans_batch[i : i + self.batch], goal, formation)
-                                   for i in range(0, k, self.batch)])
-        cols = np.concatenate([_columns(p) for p in plans_batch] + [_columns(plans_batch[-1])] * (self.batch - k), 1)
-        return self._values(poses.T, cols, goal, formation.T)[0].ravel()[:k].copy()
-
-    def _own_args(self, agent: int, poses, plans, goal, formation):
-        order = [agent] + [j for j in range(self.agents) if j != agent]
-        summary = self._others(poses[order].T, _columns(plans[order]), goal, formation[order].T)[0].copy()
-        return poses[agent], summary, goal, formation[agent], float(self.agents)
+        """Returns J for each of the plan sets (K, N, H, 2), in as few calls as the chunks allow."""
+        k, n = len(plans_batch), self.agents
+        rep = (k, 1, 1)
+        return self.kernels.value(np.tile(poses, rep), plans_batch.reshape(k, n, -1), np.tile(goal, rep),
+                                  np.tile(formation, rep))[0][:, 0, 0]
 
     def own_derivatives(self, agent: int, poses, plans, goal, formation) -> OwnBlock:
         """Returns J, gradient (2H,) and Hessian (2H, 2H) with respect to plans[agent], flattened (v0, w0, v1, ...)."""
-        z0, summary, goal, form, n = self._own_args(agent, poses, plans, goal, formation)
-        cost, grad, hess = self._own(z0, plans[agent].ravel(), summary, goal, form, n)
-        return OwnBlock(float(cost[0, 0]), grad.ravel().copy(), hess.copy(), (z0, summary, goal, form, n))
+        order = [agent] + [j for j in range(self.agents) if j != agent]
+        goal_b, n = np.asarray(goal, float)[None, None], self.agents
+        (summary,) = self.kernels.others(poses[order][None], plans[order].reshape(1, n, -1), goal_b,
+                                         formation[order][None])
+        fixed = (poses[agent][None, None], summary, goal_b, formation[agent][None, None], np.full((1, 1, 1), float(n)))
+        cost, grad, hess = self.kernels.own_derivs(fixed[0], plans[agent].reshape(1, 1, -1), *fixed[1:])
+        return OwnBlock(float(cost[0, 0, 0]), grad[0, 0], hess[0], fixed)
 
     def own_trial_values(self, block: OwnBlock, trials: np.ndarray) -> np.ndarray:
-        """Returns J for up to TRIALS own blocks (K, 2H), the others held as when `block` was taken."""
+        """Returns J for own blocks trials (K, 2H), the others held as when `block` was taken."""
         k = len(trials)
-        cols = np.empty((2 * self.horizon, TRIALS))
-        cols[:, :k] = trials.T
-        cols[:, k:] = trials[-1][:, None]
-        z0, p, goal, form, n = block.fixed
-        return self._own_trials(z0, cols, p, goal, form, n)[0].ravel()[:k].copy()
-
-
-def _batched(fn: ca.Function, varying: int, batch: int) -> ca.Function:
-    """Returns fn evaluated on `batch` column blocks of input `varying`, the other inputs shared."""
-    args = [ca.MX.sym(fn.name_in(i), *fn.sparsity_in(i).shape) for i in range(fn.n_in())]
-    args[varying] = ca.MX.sym(fn.name_in(varying), fn.size1_in(varying), fn.size2_in(varying) * batch)
-    return ca.Function(f"{fn.name()}_x{batch}", args, [fn.map(batch)(*args)])
-
-
-def _columns(plans: np.ndarray) -> np.ndarray:
-    """(N, H, 2) -> (2H, N), the column-per-robot layout of the compiled functions."""
-    return plans.reshape(plans.shape[0], -1).T
+        fixed = [np.repeat(x, k, axis=0) for x in block.fixed]
+        return self.kernels.own_value(fixed[0], trials[:, None], *fixed[1:])[0][:, 0, 0]

@@ -128,6 +128,7 @@ class AgentStats(Message):
     decode_s: Seconds
     plan_bytes: Count  # wire size of one own plan message
     invalid_other: Count = 0  # malformed state and run messages dropped
+    cpu_s: Seconds = 0.0  # process CPU of the agent since its run began (every thread: Zenoh's too)
     sent_s: float
 
 

@@ -22,7 +22,7 @@ from pydantic import BaseModel, ValidationError
 
 from schemas.messages import MAX_AGENTS, MAX_HORIZON, Plan
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAX_MESSAGE_BYTES = 64 * 1024
 ARRAY_EXT = 1
 _F64 = np.dtype("<f8")

@@ -103,6 +103,12 @@ SCRIPT_SECTIONS = [  # (heading, explanation, command): scripts that print Markd
      "passwords and the access-control policy of `dmpc secure init`, alternating; then the realtime swarm "
      "of 4 agents at p_bar = 27 with SHRED on loopback (`dmpc swarm`), plain and secured alternating.",
      ["-m", "services.bench_security", "--messages", "{messages}", "--duration-s", "15", "--runs", "{runs}"]),
+    ("Agent process: CPU per iteration in the swarm against in-process",
+     "Process CPU per agent iteration: `dmpc simulate` of the scenario in one process (all N agents, after a "
+     "warm-up step) against each swarm agent's own `cpu_s` (all its threads, from the run record) over the "
+     "iterations it played; local swarm on loopback with Prometheus endpoints on; one run per seed and timing. "
+     "Target (issue 12): ratio at most 2, info received at least 0.95 in realtime.",
+     ["-m", "services.bench_agent", "--duration-s", "15", "--seeds", "{seeds}"]),
 ]
 
 
@@ -110,8 +116,10 @@ def script_sections(quick: bool) -> list[str]:
     """Returns the sections printed by the codec and swarm benchmark scripts."""
     rows: list[str] = []
     for heading, text, args in SCRIPT_SECTIONS:
-        argv = [a.format(calls=200 if quick else 2000, messages=100 if quick else 500, runs=1 if quick else 3)
-                for a in args]
+        argv = [a.format(calls=200 if quick else 2000, messages=100 if quick else 500, runs=1 if quick else 3,
+                         seeds="6") for a in args]
+        if not quick and "services.bench_agent" in argv:
+            argv[-1:] = ["6", "7", "8"]
         proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, timeout=1800)
         body = proc.stdout.strip() if proc.returncode == 0 else f"(failed: {proc.stderr.strip().splitlines()[-1:]})"
         rows += ["", f"## {heading}", "", text, f"Command: `python {' '.join(argv)}`", "", body]

@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dmpc.batch import simulate_batch, warm_up
+from dmpc.batch import simulate_batch
 from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
+from dmpc.problem import warm_up
 from dmpc.scenarios import test_scenario
 from services.reproduce import (
     ROOT,
@@ -64,7 +65,7 @@ def speedup(agents: int, scenarios: int, duration_s: float, repeats: int) -> tup
 def whole_runs(job: tuple[str, int, int]) -> dict:
     """Returns CPU seconds per scenario of a batched run over the paper's whole T_end, and the part of it spent
     in each native CasADi kernel (job: codec, N, scenarios; run in a worker process)."""
-    from dmpc.batch import kernel_instructions, kernel_seconds
+    from dmpc.problem import kernel_instructions, kernel_seconds
     from services.reproduce import Job, _runtime
 
     codec_name, agents, scenarios = job
@@ -100,7 +101,7 @@ def where_the_time_goes(scenarios: int, workers: int, small: list[dict]) -> list
         got = {(r["codec"], r["agents"]): r for r in pool.imap_unordered(whole_runs, jobs)}
     rows = ["", f"Where the time goes: batched runs of {scenarios} scenarios over the paper's whole T_end, `none` and",
             f"`shred`, CPU time per scenario in one process each ({workers} at a time). `native` is the time inside the",
-            "compiled CasADi kernels (dmpc.batch.kernel_seconds: the others' summary, the own-block derivatives",
+            "compiled CasADi kernels (dmpc.problem.kernel_seconds: the others' summary, the own-block derivatives",
             "with the exact Hessian, the line-search values, the convex-step values); the rest is numpy linear",
             "algebra, onnxruntime and Python. Full scale: the paper's 200 scenarios, `none` once and `shred`'s cost",
             f"for each of the other {PAPER_CODECS - 1} codecs (in the 20-scenario runs below the costliest codec takes",

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from dmpc.agent import Agent, SolverConfig, newton_direction, positive_definite
+from dmpc.agent import Agent, SolverConfig, newton_directions, positive_definite
 from dmpc.formation import InputBox
 from dmpc.plant import KinematicPlant
 from dmpc.problem import FormationProblem
@@ -60,17 +60,19 @@ def test_projected_newton_holds_variables_pushed_out_of_the_box():
     hess = np.diag([2.0, 2.0])
     u = np.array([1.0, 0.0])
     grad = np.array([-1.0, 1.0])  # first variable at its upper bound, pushed further up
-    d = newton_direction(grad, hess, -np.ones(2), np.ones(2), u)
+    d = newton_directions(grad[None], hess[None], -np.ones(2), np.ones(2), u[None])[0]
     assert d[1] == pytest.approx(-0.5)  # Newton on the free one
     assert np.clip(u + d, -1, 1)[0] == 1.0  # the held one does not move after projection
 
 
 def test_positive_definite_shift_makes_cholesky_work():
     indefinite = np.array([[1.0, 0.0], [0.0, -3.0]])
-    chol = positive_definite(indefinite)
+    chol = positive_definite(indefinite[None])[0]
     shifted = chol @ chol.T
     assert np.all(np.linalg.eigvalsh(shifted) > 0)
-    assert np.allclose(positive_definite(np.eye(2)), np.eye(2))  # no shift when not needed
+    # The smallest shift: |lambda_min| plus the floor times the largest diagonal entry.
+    assert np.allclose(shifted - indefinite, (3.0 + 1e-10 * 3.0) * np.eye(2), rtol=0, atol=1e-12)
+    assert np.allclose(positive_definite(np.eye(2)[None])[0], np.eye(2))  # no shift when not needed
 
 
 def test_gradient_direction_also_descends():

@@ -5,13 +5,12 @@
 The first run compiles the mapped CasADi functions (a few minutes; cached in ~/.cache/dmpc).
 """
 
-import dataclasses
 
 import numpy as np
 import pytest
 
-from dmpc.agent import SolverConfig, newton_direction, positive_definite
-from dmpc.batch import newton_directions, positive_definite_batch, simulate_batch
+from dmpc.agent import SolverConfig, newton_directions, positive_definite
+from dmpc.batch import simulate_batch
 from dmpc.channel import IdealChannel, parse_channel
 from dmpc.closed_loop import simulate
 from dmpc.codec import CodecError, IdentityCodec, make_codec
@@ -160,33 +159,31 @@ def _symmetric(rng, m, kind):
     return a
 
 
-def test_stacked_factorisations_equal_positive_definite_member_by_member():
+def test_a_stack_factorises_each_member_as_it_would_alone():
+    # Members take different paths (plain, floor shift, eigenvalue shift); grouping must not change a bit.
     rng = np.random.default_rng(0)
     for m in (1, 7, 40):
         stack = np.stack([_symmetric(rng, m, kind) for kind in ("pd", "indefinite", "singular", "pd") * 3])
         for floor, margin in ((1e-10, 0.0), (1e-6, 0.5)):
-            got = positive_definite_batch(stack, floor, margin)
-            for member, chol in zip(stack, got, strict=True):
-                assert np.array_equal(positive_definite(member, floor, margin), chol)
+            got = positive_definite(stack, floor, margin)
+            for k, member in enumerate(stack):
+                assert np.array_equal(positive_definite(member[None], floor, margin)[0], got[k])
+                shift = got[k] @ got[k].T - member
+                assert np.all(np.linalg.eigvalsh(got[k] @ got[k].T) > 0)
+                assert np.allclose(shift, shift[0, 0] * np.eye(m), atol=1e-9 * max(1, abs(shift[0, 0])))
 
 
-def test_batched_newton_directions_equal_newton_direction_row_by_row():
+def test_newton_directions_of_a_stack_equal_those_of_each_row_alone():
     rng = np.random.default_rng(1)
     k, m = 12, 40
     hess = np.stack([_symmetric(rng, m, ("pd", "indefinite", "singular")[j % 3]) for j in range(k)])
     grad = rng.normal(size=(k, m))
     upper = np.ones(m)
-    u = np.clip(rng.normal(size=(k, m)), -1, 1)  # many entries on the bounds
+    u = np.clip(rng.normal(size=(k, m)), -1, 1)  # many entries on the bounds: free sets of different sizes
     got = newton_directions(grad, hess, -upper, upper, u)
     for row in range(k):
-        assert np.array_equal(newton_direction(grad[row], hess[row], -upper, upper, u[row]), got[row])
-
-
-def test_every_solver_setting_is_one_the_batched_engine_mirrors():
-    # A new SolverConfig field changes Agent; dmpc/batch.py must learn it before this passes again.
-    mirrored = {"iterations_per_step", "direction", "step_initial", "step_factor", "armijo", "max_trials",
-                "combination", "policy", "shift_floor", "shift_margin"}
-    assert {f.name for f in dataclasses.fields(SolverConfig)} == mirrored
+        alone = newton_directions(grad[row : row + 1], hess[row : row + 1], -upper, upper, u[row : row + 1])[0]
+        assert np.array_equal(alone, got[row])
 
 
 def test_bad_batches_are_rejected():

@@ -2,7 +2,8 @@ import numpy as np
 
 from dmpc.agent import SolverConfig
 from dmpc.channel import parse_channel
-from dmpc.closed_loop import PlanBook, simulate
+from dmpc.closed_loop import simulate
+from dmpc.exchange import PlanBook
 from dmpc.formation import line_formation
 from dmpc.scenarios import Scenario, formation_at
 
@@ -43,12 +44,16 @@ def test_dynamic_plant_differs_from_the_model_but_still_converges():
 
 
 def test_plan_book_prefers_newest_and_shifts_old_plans():
-    book = PlanBook()
+    book = PlanBook((3,), horizon=4)  # one receiver, senders 0..2
+    one = np.array([False, True, False])
     old = np.arange(8.0).reshape(4, 2)
-    book.put(1, t=3, p=2, plan=old)
-    book.put(1, t=3, p=1, plan=np.zeros((4, 2)))  # older than what it holds: ignored
+    assert not book.held().any()
+    book.put(one, old, t=3, p=2)
+    book.put(one, np.zeros((4, 2)), t=3, p=1)  # older than what it holds: ignored
+    assert book.held().tolist() == [False, True, False]
     assert np.array_equal(book.best(t=3)[1], old)
     assert np.array_equal(book.best(t=5)[1], [[4, 5], [6, 7], [6, 7], [6, 7]])
     newer = np.ones((4, 2))
-    book.put(1, t=4, p=0, plan=newer)
+    book.put(one, newer, t=4, p=0)
     assert np.array_equal(book.best(t=4)[1], newer)
+    assert np.array_equal(book.best(t=40)[1], newer)  # older than the horizon: the last input held

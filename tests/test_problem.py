@@ -58,7 +58,7 @@ def test_batched_values_equal_single_values():
     n, h = 3, 5
     prob = FormationProblem(n, h)
     poses, plans, goal, form = _case(n, h, seed=2)
-    batch = np.stack([plans * s for s in np.linspace(0, 1, prob.batch + 3)])  # more than one call's worth
+    batch = np.stack([plans * s for s in np.linspace(0, 1, 300)])  # more than one call's worth (256 columns)
     values = prob.values(poses, batch, goal, form)
     assert np.allclose(values, [prob.value(poses, b, goal, form) for b in batch], rtol=1e-13)
     block = prob.own_derivatives(0, poses, plans, goal, form)

@@ -100,8 +100,9 @@ def test_bad_plans_raise_wire_error_only(name):
 def test_a_message_of_another_schema_version_is_refused_naming_both_versions():
     good = ["plan", 1, 7, 2, "none", b"", False, 1.0]
     assert wire.decode(_raw(good), Plan).agent == 1
-    with pytest.raises(wire.VersionError, match=f"schema version 2; this side speaks schema version {wire.SCHEMA_VERSION}"):
-        wire.decode(_raw(good, version=2), Plan)
+    other = wire.SCHEMA_VERSION + 1
+    with pytest.raises(wire.VersionError, match=f"schema version {other}; this side speaks schema version {wire.SCHEMA_VERSION}"):
+        wire.decode(_raw(good, version=other), Plan)
     with pytest.raises(wire.VersionError, match="before versions") as err:  # a dmpc from before versions
         wire.decode(msgpack.packb(good, use_bin_type=True), Plan)
     assert err.value.theirs is None and isinstance(err.value, wire.WireError)

@@ -34,7 +34,7 @@ def _plan(value: float) -> np.ndarray:
 
 
 def test_inbox_uses_this_iteration_and_counts_it_in_time():
-    inbox = Inbox(0, 3)
+    inbox = Inbox(0, 3, 4)
     assert inbox.offer(1, 0, 0, _plan(1)) == "pending"
     assert inbox.missing(0, 0) == [2]
     best = inbox.close(0, 0)
@@ -43,7 +43,7 @@ def test_inbox_uses_this_iteration_and_counts_it_in_time():
 
 
 def test_inbox_prefers_this_iteration_then_a_later_one_then_the_last():
-    inbox = Inbox(0, 3)
+    inbox = Inbox(0, 3, 4)
     inbox.offer(1, 0, 0, _plan(1))
     inbox.offer(2, 0, 0, _plan(2))
     inbox.close(0, 0)
@@ -53,7 +53,7 @@ def test_inbox_prefers_this_iteration_then_a_later_one_then_the_last():
 
 
 def test_inbox_late_stale_and_far_future():
-    inbox = Inbox(0, 2)
+    inbox = Inbox(0, 2, 4)
     assert inbox.offer(1, 30, 0, _plan(1)) == "pending"  # joined late: not anchored yet
     inbox.close(0, 0)
     assert inbox.counts[(1, "invalid")] == 1 and not inbox.pending  # anchored at t = 0: step 30 was a lie

@@ -5,7 +5,7 @@
 Pure bookkeeping, no transport: the agent process offers every valid plan it receives and, at the
 end of each iteration, `close` returns the best information available for the convex step: the
 plan of this iteration, else one of a later iteration, else the last one it has (shifted to now by
-`PlanBook.best`), exactly as `dmpc simulate` uses `PlanBook`.
+`PlanBook.best`), the book `dmpc simulate` keeps (dmpc.exchange).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from collections import Counter
 
 import numpy as np
 
-from dmpc.closed_loop import PlanBook
+from dmpc.exchange import PlanBook
 
 OUTCOMES = ("in_time", "late", "stale", "invalid")
 MAX_PENDING = 64  # iterations buffered ahead of the current one
@@ -23,9 +23,9 @@ MAX_PENDING = 64  # iterations buffered ahead of the current one
 class Inbox:
     """Plans of the peers of agent `index` in a formation of `agents`, with counts per (peer, outcome)."""
 
-    def __init__(self, index: int, agents: int):
+    def __init__(self, index: int, agents: int, horizon: int):
         self.index, self.agents = index, agents
-        self.book = PlanBook()
+        self.book = PlanBook((agents,), horizon)  # [sender]
         self.pending: dict[tuple[int, int], dict[int, np.ndarray]] = {}  # (t, p) -> peer -> plan
         self.seen: set[tuple[int, int, int]] = set()  # (peer, t, p) already offered
         self.closed = (-1, -1)  # the last iteration (t, p) closed
@@ -47,7 +47,7 @@ class Inbox:
         if (t, p) > self.closed:
             self.pending.setdefault((t, p), {})[peer] = plan
             return "pending"
-        self.book.put(peer, t, p, plan)
+        self._put(peer, t, p, plan)
         return self._count(peer, "late")
 
     def invalid(self, peer: int | str) -> str:
@@ -70,11 +70,11 @@ class Inbox:
         for peer in self.peers():
             if peer in this:
                 self._count(peer, "in_time")
-                self.book.put(peer, t, p, this[peer])
+                self._put(peer, t, p, this[peer])
                 continue
             for key in later:
                 if peer in self.pending[key]:
-                    self.book.put(peer, *key, self.pending[key][peer])
+                    self._put(peer, *key, self.pending[key][peer])
                     break
         self.expected += len(self.peers())
         self.closed = (t, p)
@@ -86,7 +86,13 @@ class Inbox:
             for peer in self.pending.pop(key):
                 self._count(peer, "invalid")
         self.seen = {s for s in self.seen if s[1] >= t - 1}
-        return self.book.best(t)
+        best = self.book.best(t)
+        return {j: best[j] for j in np.flatnonzero(self.book.held())}
+
+    def _put(self, peer: int, t: int, p: int, plan: np.ndarray) -> None:
+        mask = np.zeros(self.agents, dtype=bool)
+        mask[peer] = True
+        self.book.put(mask, plan, t, p)
 
     def total(self, outcome: str) -> int:
         return sum(n for (_, o), n in self.counts.items() if o == outcome)

@@ -9,12 +9,11 @@ combine; then publish input/<i> and stats/<i>. Timing (from the run message):
 - sync: wait until every live peer's plan of iteration p is there, or `sync_timeout_s`.
 - realtime: iteration p of step t ends at tick + (p + 1) (dt - guard) / p_bar; at half of that
   budget, if a plan is missing, republish the own plan once; at the deadline go on with what is there.
-Zenoh callbacks only decode and queue; all solving happens on the main thread.
+Zenoh callbacks only queue the samples (services.node); decoding and solving happen on the main thread.
 """
 
 from __future__ import annotations
 
-import queue
 import signal
 import sys
 import tempfile
@@ -37,11 +36,11 @@ from schemas.messages import AgentStats, Input, Plan, RunControl, State
 from services.agent import telemetry as tm
 from services.agent.config import AgentConfig
 from services.agent.inbox import OUTCOMES, Inbox
+from services.node import Event, Node, Presence, Received
 from services.settings import log_dropped, run_cli, service_session
 
 BOX_SLACK = 2.0  # a decoded plan beyond twice the input box is hostile, not a codec error
 MAX_RUN_QUERIES = 100  # states of unknown runs we ask the simulator about (bounded: states can be forged)
-MAX_QUEUED = 10_000  # events waiting for the main thread; beyond that a flood is dropped at the door
 
 
 @dataclass
@@ -108,28 +107,31 @@ def _fetch_codec(config: AgentConfig, session: zenoh.Session, public_key: bytes 
     return None
 
 
-class AgentNode:
+class AgentNode(Node):
     """Agent `config.agent_id` on one Zenoh session; `serve()` plays runs until stopped."""
 
     def __init__(self, config: AgentConfig, session: zenoh.Session, codec: Codec, log):
-        self.config, self.session, self.codec, self.log = config, session, codec, log
+        super().__init__(session)
+        self.config, self.codec, self.log = config, codec, log
         self.index, self.agents, self.horizon = config.agent_id, config.agents, config.horizon
         self.problem = FormationProblem(self.agents, self.horizon, box=InputBox())
         self.ids = (config.swarm, config.codec, str(self.index))  # telemetry.IDS
         tm.declare(self.ids, [j for j in range(self.agents) if j != self.index], OUTCOMES)
-        self.events: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
+        self.metric = tm.bound(self.ids)
         self.stopping = threading.Event()
         self.alive: set[int] = set()
         self.latent_dtype = np.dtype(codec.latent_dtype).newbyteorder("<")
         self.latent_size = codec.latent_size(self.horizon)
-        self.inbox = Inbox(self.index, self.agents)
+        self.inbox = Inbox(self.index, self.agents, self.horizon)
         self.reported: Counter[tuple[int | str, str]] = Counter()  # outcomes already on Prometheus
         self.run: RunControl | None = None
         self.next_state: State | None = None
         self.stop_seen = False
         self.step_times = StepTimes()
         self.sent = self.republished = self.invalid_other = 0
+        self.run_cpu_s = 0.0  # process CPU when the run began
         self.asked: set[str] = set()  # run ids already queried
+        self.to_ask: list[str] = []  # states of runs never heard of: asked between steps, never inside a handler
         swarm = config.swarm
         # realtime: a plan that cannot leave now is worthless later (drop); sync: every plan must arrive.
         self.plan_pubs = {
@@ -141,95 +143,83 @@ class AgentNode:
         self.input_pub = session.declare_publisher(keys.input_key(swarm, self.index),
                                                    congestion_control=zenoh.CongestionControl.BLOCK)
         self.stats_pub = session.declare_publisher(keys.stats_key(swarm, self.index))
-        self.subs = [
-            session.declare_subscriber(keys.plan_key(swarm), self._on_plan),
-            session.declare_subscriber(keys.state_key(swarm), self._on_state),
-            session.declare_subscriber(keys.run_key(swarm), self._on_run),
-            session.liveliness().declare_subscriber(keys.alive_key(swarm, "agent"), self._on_alive, history=True),
-        ]
+        self.subscribe("plan", keys.plan_key(swarm), remote_only=True)  # not our own plans back
+        self.subscribe("state", keys.state_key(swarm))
+        self.subscribe("run", keys.run_key(swarm))
+        self.watch_alive(keys.alive_key(swarm, "agent"))
 
-    # --- Zenoh callbacks (other threads): decode the envelope, queue, never raise ---
-    def _on_plan(self, sample: zenoh.Sample) -> None:
-        peer = keys.agent_of(str(sample.key_expr))
+    # --- events, on the main thread (services.node.Node.wait) ---
+    def overflow(self, topic: str) -> None:
+        tm.INVALID_MESSAGES.labels(*self.ids, "overflow").inc()
+
+    def handle(self, event: Event) -> None:
+        if isinstance(event, Presence):
+            if event.role == "agent" and event.ident.isdigit():
+                (self.alive.add if event.alive else self.alive.discard)(int(event.ident))
+        elif event.topic == "plan":
+            self._on_plan(event)
+        elif event.topic == "state":
+            self._on_state(event)
+        elif event.topic == "run":
+            try:
+                self._receive_run(wire.decode(event.payload, RunControl))
+            except wire.WireError as err:
+                self._bad("run", err)
+
+    def _bad(self, key: str, err: Exception) -> None:
+        tm.INVALID_MESSAGES.labels(*self.ids, key).inc()
+        self.invalid_other += 1
+        log_dropped(self.log, key, err)
+
+    def _on_plan(self, event: Received) -> None:
+        peer = keys.agent_of(event.key)
         if peer == self.index:
-            return  # our own publication comes back to us
+            return  # our own publication (a remote_only subscriber should not see it)
         try:
-            msg = wire.decode(sample.payload.to_bytes(), Plan)
+            msg = wire.decode(event.payload, Plan)
             if msg.agent != peer:
-                raise wire.WireError(f"agent id {msg.agent} does not match key {sample.key_expr}")
+                raise wire.WireError(f"agent id {msg.agent} does not match key {event.key}")
             if msg.agent >= self.agents:
                 raise wire.WireError(f"agent id {msg.agent} outside the formation of {self.agents}")
             if msg.codec != self.codec.name:
                 raise wire.WireError(f"codec {msg.codec!r}, expected {self.codec.name!r}")
         except wire.WireError as err:
-            self._queue(("invalid", peer, err))
+            self.inbox.invalid(peer if self._peer_label(peer) != "unknown" else "unknown")
+            log_dropped(self.log, "plan", err)
             return
-        self._queue(("plan", msg))
+        self._receive_plan(msg)
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
+    def _on_state(self, event: Received) -> None:
         try:
-            self._queue(("state", wire.decode(sample.payload.to_bytes(), State)))
+            msg = wire.decode(event.payload, State)
         except wire.WireError as err:
-            self._queue(("bad", "state", err))
+            self._bad("state", err)
+            return
+        unknown = self.run is None or msg.run_id != self.run.run_id
+        if unknown and msg.run_id not in self.asked and len(self.asked) < MAX_RUN_QUERIES:
+            self.asked.add(msg.run_id)
+            self.to_ask.append(msg.run_id)
+        if self.run and msg.run_id == self.run.run_id and (self.next_state is None or msg.t > self.next_state.t):
+            self.next_state = msg
 
-    def _on_run(self, sample: zenoh.Sample) -> None:
-        try:
-            self._queue(("run", wire.decode(sample.payload.to_bytes(), RunControl)))
-        except wire.WireError as err:
-            self._queue(("bad", "run", err))
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        role_id = keys.alive_of(str(sample.key_expr))
-        if role_id and role_id[1].isdigit():
-            self.events.put(("alive", int(role_id[1]), sample.kind == zenoh.SampleKind.PUT))  # never dropped
-
-    def _queue(self, event: tuple) -> None:
-        try:
-            self.events.put_nowait(event)
-        except queue.Full:
-            tm.INVALID_MESSAGES.labels(*self.ids, "overflow").inc()
-
-    # --- event handling on the main thread ---
     def _peer_label(self, peer: int | None) -> str:
         return str(peer) if peer is not None and 0 <= peer < self.agents and peer != self.index else "unknown"
 
-    def _handle(self, event: tuple) -> None:
-        kind = event[0]
-        if kind == "plan":
-            self._receive_plan(event[1])
-        elif kind == "invalid":
-            label = self._peer_label(event[1])
-            self.inbox.invalid(event[1] if label != "unknown" else label)
-            log_dropped(self.log, "plan", event[2])
-        elif kind == "alive":
-            (self.alive.add if event[2] else self.alive.discard)(event[1])
-        elif kind == "state":
-            msg = event[1]
-            unknown = self.run is None or msg.run_id != self.run.run_id
-            if unknown and msg.run_id not in self.asked and len(self.asked) < MAX_RUN_QUERIES:
-                self._ask_run(msg.run_id)
-            if self.run and msg.run_id == self.run.run_id and (self.next_state is None or msg.t > self.next_state.t):
-                self.next_state = msg
-        elif kind == "run":
-            self._receive_run(event[1])
-        elif kind == "bad":
-            tm.INVALID_MESSAGES.labels(*self.ids, event[1]).inc()
-            self.invalid_other += 1
-            log_dropped(self.log, event[1], event[2])
-
-    def _ask_run(self, run_id: str) -> None:
-        # A state of a run we never heard of: we joined late (or restarted); the simulator answers on `run`.
-        self.asked.add(run_id)
-        for reply in self.session.get(keys.run_key(self.config.swarm), timeout=1.0):
-            if reply.ok is None:
-                continue
-            try:
-                msg = wire.decode(reply.ok.payload.to_bytes(), RunControl)
-            except wire.WireError:
-                continue
-            if msg.run_id == run_id:
-                self.log.info("joined run %s late", run_id)
-                self._receive_run(msg)
+    def _ask_runs(self) -> None:
+        """Asks the simulator (`run` queryable) about the runs of states we saw but never heard of:
+        we joined late or restarted. Called between steps, never from inside a handler."""
+        while self.to_ask:
+            run_id = self.to_ask.pop(0)
+            for reply in self.session.get(keys.run_key(self.config.swarm), timeout=1.0):
+                if reply.ok is None:
+                    continue
+                try:
+                    msg = wire.decode(reply.ok.payload.to_bytes(), RunControl)
+                except wire.WireError:
+                    continue
+                if msg.run_id == run_id:
+                    self.log.info("joined run %s late", run_id)
+                    self._receive_run(msg)
 
     def _receive_run(self, msg: RunControl) -> None:
         if msg.command == "stop":
@@ -253,8 +243,9 @@ class AgentNode:
     def _receive_plan(self, msg: Plan) -> None:
         started = time.perf_counter()
         plan = self._decode(msg.payload)
-        tm.DECODE_SECONDS.labels(*self.ids).observe(time.perf_counter() - started)
-        self.step_times.decode_s += time.perf_counter() - started
+        elapsed = time.perf_counter() - started
+        self.metric.decode_seconds.observe(elapsed)
+        self.step_times.decode_s += elapsed
         if plan is None:
             self.inbox.invalid(msg.agent)
         else:
@@ -281,23 +272,6 @@ class AgentNode:
             return None
         return plan
 
-    def _wait_event(self, until: float) -> None:
-        """Handles the next event arriving before the monotonic time `until`, then all that are queued."""
-        timeout = until - time.monotonic()
-        if timeout > 0:
-            try:
-                self._handle(self.events.get(timeout=timeout))
-            except queue.Empty:
-                return
-        self._drain()
-
-    def _drain(self) -> None:
-        while True:
-            try:
-                self._handle(self.events.get_nowait())
-            except queue.Empty:
-                return
-
     # --- the run ---
     def serve(self) -> int:
         """Plays runs until `runs` are done or the process is stopped; returns the exit code."""
@@ -306,8 +280,9 @@ class AgentNode:
         done = 0
         try:
             while not self.stopping.is_set():
+                self._ask_runs()
                 if self.run is None or self.stop_seen:
-                    self._wait_event(time.monotonic() + 0.2)
+                    self.wait(time.monotonic() + 0.2, lambda: bool(self.to_ask) or self.stopping.is_set())
                     continue
                 run = self.run
                 self.play(run)
@@ -326,19 +301,22 @@ class AgentNode:
                               combination=self.config.combination,
                               policy=self.config.policy or getattr(self.codec, "default_policy", "sender-exact"))
         agent = Agent(self.index, self.problem, run.scenario.goal, run.scenario.formation, solver)
-        self.inbox = Inbox(self.index, self.agents)
+        self.inbox = Inbox(self.index, self.agents, self.horizon)
         self.reported = Counter()
         self.step_times = StepTimes()
         self.sent = self.republished = 0
+        self.run_cpu_s = time.process_time()
         tm.INFO_RECEIVED.labels(*self.ids).set(1.0)
         tm.ITERATION_BUDGET_SECONDS.labels(*self.ids).set(run.dt_s / run.iterations)
         self.log.info("run %s: %s, %d steps, p_bar=%d, policy %s", run.run_id, run.mode, run.steps,
                       run.iterations, solver.policy)
         t_next = 0
         while not self.stopping.is_set() and not self.stop_seen and self.run is run:
+            self._ask_runs()
             if self.next_state is None or self.next_state.t < t_next:
                 self.next_state = None
-                self._wait_event(time.monotonic() + 0.2)
+                self.wait(time.monotonic() + 0.2, lambda: self.next_state is not None or self.stop_seen
+                          or bool(self.to_ask) or self.stopping.is_set())
                 continue
             state, self.next_state = self.next_state, None
             for _ in range(state.t - t_next):  # realtime: steps missed while busy; keep the warm start aligned
@@ -346,8 +324,9 @@ class AgentNode:
             self.step(agent, state, run)
             agent.end_step()
             t_next = state.t + 1
-        self.log.info("run %s over after step %d; info received %.3f", run.run_id, t_next - 1,
-                      self.inbox.info_received())
+        self.log.info("run %s over after step %d; info received %.3f; %.2f CPU s for %d iterations", run.run_id,
+                      t_next - 1, self.inbox.info_received(), time.process_time() - self.run_cpu_s,
+                      self.sent - self.republished)
 
     def step(self, agent: Agent, state: State, run: RunControl) -> None:
         """One time step: p_bar iterations of propose / exchange / combine, then the input and the stats."""
@@ -384,9 +363,9 @@ class AgentNode:
             times.solve_s += (solved - started) + (finished - combining)
             times.encode_s += encoded - solved
             times.iteration_s.append(finished - started)
-            tm.SOLVE_SECONDS.labels(*self.ids).observe((solved - started) + (finished - combining))
-            tm.ENCODE_SECONDS.labels(*self.ids).observe(encoded - solved)
-            tm.ITERATION_SECONDS.labels(*self.ids).observe(finished - started)
+            self.metric.solve_seconds.observe((solved - started) + (finished - combining))
+            self.metric.encode_seconds.observe(encoded - solved)
+            self.metric.iteration_seconds.observe(finished - started)
         if realtime and self.next_state is not None:
             return
         value = float(agent.value_function)
@@ -401,44 +380,39 @@ class AgentNode:
         data = wire.encode(message)
         self.plan_pubs[self.run.mode if self.run else "sync"].put(data)
         self.sent += 1
-        tm.PLANS_SENT.labels(*self.ids).inc()
-        tm.PLAN_BYTES.labels(*self.ids).inc(len(data))
-        tm.PLAN_MESSAGE_BYTES.labels(*self.ids).set(len(data))
+        self.metric.plans_sent.inc()
+        self.metric.plan_bytes.inc(len(data))
+        self.metric.plan_message_bytes.set(len(data))
         if republish:
             self.republished += 1
-            tm.PLANS_REPUBLISHED.labels(*self.ids).inc()
+            self.metric.plans_republished.inc()
         return message
 
     def _live_peers(self) -> list[int]:
         return [j for j in self.inbox.peers() if j in self.alive]
 
+    def _over(self) -> bool:
+        return self.stop_seen or self.stopping.is_set()
+
     def _wait_sync(self, t: int, p: int) -> None:
+        """Until every live peer's plan of (t, p) is here, or sync_timeout_s."""
         deadline = time.monotonic() + self.config.sync_timeout_s
-        while not (self.stop_seen or self.stopping.is_set()):
-            self._drain()
-            missing = self.inbox.missing(t, p, self._live_peers())
-            if not missing:
+        while not self.wait(min(deadline, time.monotonic() + 0.2),
+                            lambda: self._over() or not self.inbox.missing(t, p, self._live_peers())):
+            if time.monotonic() >= deadline:  # (else: woke to look at the stop flag set by SIGTERM)
+                self.log.warning("step %d iteration %d: no plan from %s after %.1f s", t, p,
+                                 self.inbox.missing(t, p, self._live_peers()), self.config.sync_timeout_s)
                 return
-            if time.monotonic() >= deadline:
-                self.log.warning("step %d iteration %d: no plan from %s after %.1f s", t, p, missing,
-                                 self.config.sync_timeout_s)
-                return
-            self._wait_event(min(deadline, time.monotonic() + 0.2))
 
     def _wait_realtime(self, t: int, p: int, deadline: float, budget_s: float, message: Plan) -> None:
-        half = deadline - budget_s / 2
-        republished = False
-        while not (self.stop_seen or self.stopping.is_set()):
-            self._drain()
-            if not self.inbox.missing(t, p):
-                return
-            now = time.monotonic()
-            if now >= deadline:
-                return
-            if not republished and now >= half:
-                self._publish_plan(t, p, message.payload, republish=True)
-                republished = True
-            self._wait_event(deadline if republished else half)
+        """Until every peer's plan of (t, p) is here or the deadline; at half the budget, if one is missing,
+        the own plan is republished once."""
+        def done() -> bool:
+            return self._over() or not self.inbox.missing(t, p)
+
+        if not self.wait(deadline - budget_s / 2, done) and time.monotonic() < deadline:
+            self._publish_plan(t, p, message.payload, republish=True)
+            self.wait(deadline, done)
 
     def _publish_stats(self, t: int, value: float, times: StepTimes, plan_bytes: int) -> None:
         self._report_outcomes()
@@ -453,7 +427,8 @@ class AgentNode:
                            republished=self.republished,
                            iteration_s=float(np.mean(times.iteration_s)) if times.iteration_s else 0.0,
                            solve_s=times.solve_s, encode_s=times.encode_s, decode_s=times.decode_s,
-                           plan_bytes=plan_bytes, invalid_other=self.invalid_other, sent_s=time.time())
+                           plan_bytes=plan_bytes, invalid_other=self.invalid_other,
+                           cpu_s=time.process_time() - self.run_cpu_s, sent_s=time.time())
         self.stats_pub.put(wire.encode(stats))
 
 

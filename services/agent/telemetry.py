@@ -9,6 +9,8 @@ swarms or two codecs on one Prometheus never sum together), `agent` (this proces
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from prometheus_client import Counter, Gauge, Histogram
 
 IDS = ["swarm", "codec", "agent"]  # the labels every metric starts with: AgentNode.ids
@@ -47,3 +49,23 @@ def declare(ids: tuple[str, str, str], peers: list[int], outcomes: tuple[str, ..
     for peer in peers:
         for outcome in outcomes:
             PLANS_RECEIVED.labels(*ids, str(peer), outcome)
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The series of one agent that the hot path updates, looked up once (a `labels()` call costs microseconds)."""
+
+    plans_sent: Counter
+    plans_republished: Counter
+    plan_bytes: Counter
+    plan_message_bytes: Gauge
+    iteration_seconds: Histogram
+    solve_seconds: Histogram
+    encode_seconds: Histogram
+    decode_seconds: Histogram
+
+
+def bound(ids: tuple[str, str, str]) -> Bound:
+    """Returns the hot-path series of agent `ids`."""
+    return Bound(*(m.labels(*ids) for m in (PLANS_SENT, PLANS_REPUBLISHED, PLAN_BYTES, PLAN_MESSAGE_BYTES,
+                                            ITERATION_SECONDS, SOLVE_SECONDS, ENCODE_SECONDS, DECODE_SECONDS)))

@@ -17,7 +17,8 @@ from typing import IO
 
 import numpy as np
 
-from dmpc.closed_loop import Outcomes, SimulationResult
+from dmpc.closed_loop import SimulationResult
+from dmpc.exchange import Outcomes
 from dmpc.formation import DT_S
 from dmpc.scenarios import Scenario
 from schemas.messages import AgentStats, RunControl, StepRecord
