@@ -180,9 +180,13 @@ class Kernels:
 DEFAULT_WEIGHTS = CostWeights()
 
 
-@cache
 def kernels(agents: int, horizon: int, weights: CostWeights = DEFAULT_WEIGHTS, dt: float = DT_S) -> Kernels:
     """Returns the compiled functions of J (one set per process and size; shared by every agent of it)."""
+    return _kernels(agents, horizon, weights, float(dt))
+
+
+@cache
+def _kernels(agents: int, horizon: int, weights: CostWeights, dt: float) -> Kernels:
     args, cost = _own_cost_sx(horizon, weights, dt)
     hess, grad = ca.hessian(cost, args[1])
     derivs = ca.Function(f"own_derivs_h{horizon}", args, [cost, grad, hess])
@@ -202,11 +206,16 @@ def kernels(agents: int, horizon: int, weights: CostWeights = DEFAULT_WEIGHTS, d
                    Mapped(team, VALUE_CHUNKS))
 
 
-def warm_up(agents: int, horizon: int = 20) -> None:
-    """Compiles (first time) and loads every chunk size of the functions for N agents, so timings exclude it
-    (and an image build leaves them in the cache: see Dockerfile, stage `kernels`)."""
-    for mapped in kernels(agents, horizon).all():
-        for size in mapped.chunks:
+AGENT_CHUNKS = {"others": (1,), "own_derivs": (1,), "own_value": (), "own_trials": (1,), "value": (8, 1)}
+
+
+def warm_up(agents: int, horizon: int = 20, agent_only: bool = False) -> None:
+    """Compiles (first time) and loads the functions for N agents, so timings exclude it. agent_only: just
+    the chunk sizes one agent process calls (dmpc.agent with K = 1: what the runtime image precompiles,
+    see Dockerfile, stage `kernels`); else every chunk size (the batched engine)."""
+    kern = kernels(agents, horizon)
+    for name, mapped in zip(AGENT_CHUNKS, kern.all(), strict=True):
+        for size in AGENT_CHUNKS[name] if agent_only else mapped.chunks:
             mapped.get(size)
 
 
