@@ -223,7 +223,7 @@ def own_steps(problem: FormationProblem, cfg: SolverConfig, poses: np.ndarray, v
     fixed = (poses[ar, holders][:, None], summary, goal, form[:, :1], np.full((k, 1, 1), float(n)))
     cost, grad, hess = kern.own_derivs(fixed[0], own[:, None], *fixed[1:])  # hess (K, 2H, 2H)
     cost, grad = cost[:, 0, 0], grad[:, 0]
-    upper = _upper(problem.box.upper.tobytes(), h)
+    upper = problem.block_upper
     if cfg.direction == "newton":
         d = newton_directions(grad, hess, -upper, upper, own, cfg.shift_floor, cfg.shift_margin)
     else:
@@ -241,14 +241,6 @@ def _own_first(n: int) -> np.ndarray:
     order = np.array([[i] + [j for j in range(n) if j != i] for i in range(n)])
     order.flags.writeable = False
     return order
-
-
-@functools.cache
-def _upper(box_upper: bytes, horizon: int) -> np.ndarray:
-    """Returns the upper input bound of a flattened block (2H,) (the lower one is its negative)."""
-    upper = np.tile(np.frombuffer(box_upper), horizon)
-    upper.flags.writeable = False
-    return upper
 
 
 def _backtrack(problem, cfg, upper, rows, u, d, cost, grad, fixed, out) -> np.ndarray:

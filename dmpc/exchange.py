@@ -31,10 +31,10 @@ class PlanBook:
     def put(self, mask: np.ndarray, plans: np.ndarray, t: int, p: int) -> None:
         """Stores plans (broadcast to (..., H, 2)) of iteration (t, p) where mask holds and nothing newer is held."""
         mask = mask & ((t > self.t) | ((t == self.t) & (p >= self.p)))
-        if mask.any():
-            self.plans = np.where(mask[..., None, None], plans, self.plans)
-            self.t = np.where(mask, t, self.t)
-            self.p = np.where(mask, p, self.p)
+        if mask.any():  # in place: only the entries taken are written
+            self.plans[mask] = np.broadcast_to(plans, self.plans.shape)[mask]
+            self.t[mask] = t
+            self.p[mask] = p
 
     def held(self) -> np.ndarray:
         return self.t >= 0

@@ -214,8 +214,9 @@ def warm_up(agents: int, horizon: int = 20, agent_only: bool = False) -> None:
     the chunk sizes one agent process calls (dmpc.agent with K = 1: what the runtime image precompiles,
     see Dockerfile, stage `kernels`); else every chunk size (the batched engine)."""
     kern = kernels(agents, horizon)
-    for name, mapped in zip(AGENT_CHUNKS, kern.all(), strict=True):
-        for size in AGENT_CHUNKS[name] if agent_only else mapped.chunks:
+    for name, sizes in AGENT_CHUNKS.items():
+        mapped = getattr(kern, name)
+        for size in sizes if agent_only else mapped.chunks:
             mapped.get(size)
 
 
@@ -261,6 +262,8 @@ class FormationProblem:
         if self.horizon < 1:
             raise ValueError(f"the horizon must be at least 1, got {self.horizon}")
         self.kernels = kernels(self.agents, self.horizon, self.weights, self.dt)
+        self.block_upper = np.tile(self.box.upper, self.horizon)  # bound of a flattened own block (2H,)
+        self.block_upper.flags.writeable = False
 
     def value(self, poses: np.ndarray, plans: np.ndarray, goal: np.ndarray, formation: np.ndarray) -> float:
         """Returns J(z, u) for poses (N, 3) and plans (N, H, 2)."""

@@ -116,10 +116,8 @@ def script_sections(quick: bool) -> list[str]:
     """Returns the sections printed by the codec and swarm benchmark scripts."""
     rows: list[str] = []
     for heading, text, args in SCRIPT_SECTIONS:
-        argv = [a.format(calls=200 if quick else 2000, messages=100 if quick else 500, runs=1 if quick else 3,
-                         seeds="6") for a in args]
-        if not quick and "services.bench_agent" in argv:
-            argv[-1:] = ["6", "7", "8"]
+        argv = [part for a in args for part in a.format(calls=200 if quick else 2000, messages=100 if quick else 500,
+                                                         runs=1 if quick else 3, seeds="6" if quick else "6 7 8").split()]
         proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, timeout=1800)
         body = proc.stdout.strip() if proc.returncode == 0 else f"(failed: {proc.stderr.strip().splitlines()[-1:]})"
         rows += ["", f"## {heading}", "", text, f"Command: `python {' '.join(argv)}`", "", body]
