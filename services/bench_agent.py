@@ -7,7 +7,7 @@ closed loop, after a warm-up step, divided by N x steps x p_bar agent iterations
 scenario on a local swarm (`dmpc swarm`, loopback, Prometheus endpoints on, as users run it) in
 each timing mode: every agent's own `cpu_s` (process CPU since its run began, all threads, from
 the run record) divided by the iterations it played (plans sent minus republished). Prints
-Markdown rows for BENCHMARKS.md and, last, one JSON line.
+Markdown rows for BENCHMARKS.md (with --json, then one JSON line of the same numbers).
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[6, 7, 8], help="scenario seeds")
     ap.add_argument("--modes", nargs="+", default=["realtime", "sync"], choices=["realtime", "sync"],
                     help="swarm timing modes to run")
+    ap.add_argument("--json", action="store_true", help="also print the numbers as one JSON line, last")
     args = ap.parse_args(argv)
     rows, results = [], []
     with tempfile.TemporaryDirectory(prefix="dmpc-bench-agent-") as tmp:
@@ -88,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         print(row)
-    print(json.dumps({"runs": results}))
+    if args.json:
+        print(json.dumps({"runs": results}))
     return 0
 
 
