@@ -54,6 +54,18 @@ def _client(port: int) -> zenoh.Config:
     return conf
 
 
+def _served(session, key: str, timeout_s: float = 20.0) -> list:
+    """Returns the ok replies to a query of key, asking again until there is one (the server needs a moment to
+    pack its bundles and declare) or timeout_s."""
+    replies: list = []
+    deadline = time.monotonic() + timeout_s
+    while not replies and time.monotonic() < deadline:
+        replies = [r for r in session.get(key, timeout=2.0) if r.ok is not None]
+        if not replies:
+            time.sleep(0.1)
+    return replies
+
+
 def test_bundle_round_trip_and_validation(models, tmp_path):
     data = pack_bundle(models / "shred")
     manifest = unpack_bundle(data, tmp_path / "shred")
@@ -79,11 +91,7 @@ def test_queryable_serves_bundles_to_a_second_session(models, tmp_path):
     server.start()
     try:
         with zenoh.open(_client(port)) as session:
-            replies: list = []
-            deadline = time.monotonic() + 10
-            while not replies and time.monotonic() < deadline:  # the server needs a moment to declare
-                replies = [r for r in session.get(keys.codec_key("codectest", "pca10"), timeout=2.0) if r.ok is not None]
-                time.sleep(0.1)
+            replies = _served(session, keys.codec_key("codectest", "pca10"))
             assert len(replies) == 1
             assert str(replies[0].ok.key_expr) == keys.codec_key("codectest", "pca10")
             unpack_bundle(replies[0].ok.payload.to_bytes(), tmp_path / "pca10")
@@ -163,7 +171,7 @@ def test_an_agent_refuses_a_forged_served_bundle_and_counts_it(models, tmp_path)
     refused = tm.CODEC_BUNDLES_REFUSED.labels("signtest", "shred", "0", "served")
     try:
         with zenoh.open(_client(port)) as session:
-            time.sleep(0.5)
+            assert _served(session, keys.codec_key("signtest", "shred"))  # the server is up before we count
             before = refused._value.get()
             with pytest.raises(CodecRefused, match="local bundle"):  # and the local one is unsigned
                 load_codec(agent, session, logging.getLogger("test"))
