@@ -64,8 +64,8 @@ RUN apt-get update \
 COPY dmpc /src/dmpc
 ARG DMPC_WARM_SIZES="4:20"
 RUN for size in ${DMPC_WARM_SIZES}; do \
-        PYTHONPATH=/src python -c "import sys; from dmpc.problem import warm_up; warm_up(int(sys.argv[1]), int(sys.argv[2]), agent_only=True)" \
-            "${size%%:*}" "${size##*:}" || exit 1; \
+        PYTHONPATH=/src python -c "import sys; from dmpc import compiled, problem; compiled.configure(compiled.BuildCache(folder=sys.argv[3])); problem.warm_up(int(sys.argv[1]), int(sys.argv[2]), agent_only=True)" \
+            "${size%%:*}" "${size##*:}" "${DMPC_CACHE_DIR}" || exit 1; \
     done \
     && ls -l /var/cache/dmpc/casadi
 

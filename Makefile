@@ -22,7 +22,7 @@ system-deps:
 	  { echo "installing Debian package prometheus" >&2; apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq prometheus >/dev/null; }
 
 demo: setup
-	$(PY) -m services.demo
+	$(PY) -m tools.demo
 
 simulate: setup
 	$(VENV)/bin/dmpc simulate --agents 4 --duration-s 100 --out runs/simulate --plot
@@ -36,7 +36,7 @@ lint: setup
 	$(VENV)/bin/ruff check .
 
 bench: setup
-	$(PY) -m services.bench
+	$(PY) -m tools.bench.main
 
 models: setup
 	nice -n 5 $(VENV)/bin/dmpc train build --out models
@@ -74,7 +74,7 @@ secrets:
 # up` of 4 agents with SHRED, checks from outside, the alert of a stopped agent, an emulated arm64 agent.
 # Last stdout line: one JSON object. Not part of `make test` (needs root and a Docker engine).
 e2e: setup
-	$(PY) -m services.e2e
+	$(PY) -m tools.e2e
 
 clean:
 	rm -rf build runs .pytest_cache

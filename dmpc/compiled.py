@@ -4,17 +4,18 @@ CasADi's virtual machine evaluates the own-block Hessian (H = 25) in about 200 u
 from Python costs 10-30 us per argument in conversions alone. The same function generated as C,
 compiled with gcc -O1 and called through its C API on fixed numpy buffers costs about 90 us in
 all (measured here; BENCHMARKS.md has the current numbers). Code generation is deterministic, so
-the shared object is cached in $DMPC_CACHE_DIR (default ~/.cache/dmpc) as
+the shared object is cached in the caller's build cache (`configure(BuildCache(...))`; the services
+pass $DMPC_CACHE_DIR, $DMPC_JIT and $CC in, services.settings.configure_core; default ~/.cache/dmpc) as
 
     <function>_<hash of C source, CasADi version, flags>.<machine>.<hash of `cc --version`>.so
 
 The machine and the compiler are in the name because one cache volume can be shared by hosts of
 different architectures (a mixed amd64/arm64 swarm) and compilers. Without a C compiler a kernel
 compiled for this machine by any compiler is loaded (the runtime image ships them precompiled for
-its default sizes and has no gcc); with none, or with DMPC_JIT=0, CasADi's virtual machine runs
+its default sizes and has no gcc); with none, or with native=False, CasADi's virtual machine runs
 behind the same interface. Writes are atomic (a temporary file renamed into place), so concurrent
 builders never load a half-written object. This is a build cache, the one place the core touches
-files.
+files, and only the folder its caller names.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import platform
 import shutil
 import subprocess
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -37,17 +39,37 @@ _real_p = ctypes.POINTER(ctypes.c_double)
 _int = ctypes.c_longlong  # casadi_int is long long in the generated code
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("DMPC_CACHE_DIR", Path.home() / ".cache" / "dmpc")) / "casadi"
+@dataclass(frozen=True)
+class BuildCache:
+    """Where compiled kernels are kept (`folder`/casadi), whether to compile them (`native`), and with which C compiler."""
+
+    folder: Path = Path.home() / ".cache" / "dmpc"
+    native: bool = True
+    cc: str = "gcc"
 
 
+_build = BuildCache()
 _FLAGS = ("-O1", "-fPIC", "-shared")
 _log = logging.getLogger(__name__)
 
 
+def configure(build: BuildCache) -> None:
+    """Sets the build cache of every kernel compiled from now on (kernels already loaded stay)."""
+    global _build
+    _build = build
+
+
+def build_cache() -> BuildCache:
+    return _build
+
+
+def cache_dir() -> Path:
+    return Path(_build.folder) / "casadi"
+
+
 def jit_enabled() -> bool:
-    """Returns False when DMPC_JIT=0: every function then runs in CasADi's virtual machine."""
-    return os.environ.get("DMPC_JIT", "1") != "0"
+    """Returns False when the caller chose CasADi's virtual machine for every function (BuildCache.native)."""
+    return _build.native
 
 
 @functools.cache
@@ -62,7 +84,7 @@ def _compiler_id(cc: str) -> str | None:
 def _shared_object(fn: ca.Function) -> Path | None:
     """Returns the cached shared object of `fn` for this machine, compiling it when a C compiler exists;
     None when there is neither a compiler nor a precompiled object."""
-    cc = os.environ.get("CC", "gcc")
+    cc = _build.cc
     compiler = _compiler_id(cc)
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False, "casadi_int": "long long"})

@@ -36,6 +36,15 @@ class PlanBook:
             self.t[mask] = t
             self.p[mask] = p
 
+    def put_one(self, index: int | tuple[int, ...], plan: np.ndarray, t: int, p: int) -> None:
+        """`put` with a mask of the one entry `index` (a receiver's inbox gets one sender's plan at a time):
+        the same result without building a mask and indexing the book with it."""
+        held_t = self.t[index]
+        if t > held_t or (t == held_t and p >= self.p[index]):
+            self.plans[index] = plan
+            self.t[index] = t
+            self.p[index] = p
+
     def held(self) -> np.ndarray:
         return self.t >= 0
 

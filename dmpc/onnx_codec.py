@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +32,8 @@ DEFAULT_POLICY = "sender-exact"
 
 
 def default_models_dir() -> Path:
-    """Returns $DMPC_MODELS_DIR, or the models/ folder shipped beside the package."""
-    env = os.environ.get("DMPC_MODELS_DIR")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / "models"
+    """Returns the models/ folder shipped beside the package (callers pass their own folder as `models_dir`)."""
+    return Path(__file__).resolve().parents[1] / "models"
 
 
 def read_manifest(bundle: Path, kind: str) -> dict:

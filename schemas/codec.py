@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import msgpack
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 MAX_BUNDLE_BYTES = 16 * 1024 * 1024
@@ -58,7 +59,62 @@ class CodecBundle(BaseModel):
         return self
 
 
-MODELS = (CodecBundle,)
+class CodecVersion(BaseModel):
+    """Codec server -> all on `codec-version/<name>`: version `version` of codec `name` is stored and served.
+
+    Agents fetch it at their next run boundary (never mid-run); `sha256` is that of its manifest text."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["codec_version"] = "codec_version"
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+    version: Annotated[int, Field(ge=1, lt=10**9)]
+    sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+    published_s: float
+
+
+class PlanSample(BaseModel):
+    """Agent -> trainer on `sample/<agent>`: one raw candidate plan (H, 2) and where it came from.
+
+    Agents with a learned codec send latents, so the trainer learns from these samples (one plan in
+    `sample_every`); with codec `none` it can also read the plans themselves."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, arbitrary_types_allowed=True)
+
+    kind: Literal["plan_sample"] = "plan_sample"
+    run_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+    agent: Annotated[int, Field(ge=0, lt=64)]
+    agents: Annotated[int, Field(ge=2, le=64)]
+    t: Annotated[int, Field(ge=0)]
+    p: Annotated[int, Field(ge=0)]
+    codec: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}(@[0-9]{1,9})?$")]  # name@version in use
+    plant: Annotated[str, Field(pattern=r"^[a-z]{1,32}$")]
+    plan: Annotated[bytes, Field(max_length=128 * 2 * 8)]  # (H, 2) float64 little-endian, row-major
+    sent_s: float
+
+    def array(self) -> np.ndarray:
+        """Returns the plan as a (H, 2) float64 array; raises ValueError if it is not finite or not (H, 2)."""
+        if len(self.plan) % 16:
+            raise ValueError(f"plan of {len(self.plan)} bytes is not (H, 2) float64")
+        u = np.frombuffer(self.plan, dtype="<f8").reshape(-1, 2)
+        if not len(u) or not np.all(np.isfinite(u)):
+            raise ValueError("plan is empty or not finite")
+        return u
+
+
+class TrainRequest(BaseModel):
+    """Anyone allowed -> trainer on `train`: train codec `codec` now (warm start from its latest version,
+    or from scratch)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["train_request"] = "train_request"
+    codec: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+    from_scratch: bool = False
+    sent_s: float = 0.0
+
+
+MODELS = (CodecBundle, CodecVersion, PlanSample, TrainRequest)
 
 
 SIGNATURE_FILE = "manifest.sig"

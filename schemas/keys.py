@@ -6,7 +6,11 @@ state                 simulator -> all        poses at the start of a time step
 plan/<agent>          agent -> agents         candidate u~_i of one iteration (encoded)
 input/<agent>         agent -> simulator      applied input u_i(t|t)
 stats/<agent>         agent -> metrics        per-step statistics (`simulator` publishes there too)
-codec/<name>          queryable               codec bundles
+codec/<name>[@<v>]    queryable               codec bundles: the latest version, or version v
+codec-version/<name>  codec server -> all     a new version was stored (also a queryable: the latest)
+codec-upload/<name>   trainer -> codec server a new version's bundle, checked before it is stored
+sample/<agent>        agent -> trainer        raw plans, a sample of them, for the live codec trainer
+train                 anyone -> trainer       train now (TrainRequest)
 run                   simulator -> all        start / stop and the scenario (also a queryable)
 alive/<role>/<id>     liveliness tokens       presence
 """
@@ -16,7 +20,7 @@ from __future__ import annotations
 import re
 
 PREFIX = "dmpc"
-ROLES = ("agent", "simulator", "metrics", "codec-server", "launcher")
+ROLES = ("agent", "simulator", "metrics", "codec-server", "codec-trainer", "launcher")
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
@@ -51,8 +55,36 @@ def stats_key(swarm: str, agent: int | str = "*") -> str:
     return f"{swarm_prefix(swarm)}/stats/{_segment(agent)}"
 
 
-def codec_key(swarm: str, name: str = "*") -> str:
-    return f"{swarm_prefix(swarm)}/codec/{_segment(name)}"
+def codec_key(swarm: str, name: str = "*", version: int | None = None) -> str:
+    """Returns codec/<name> (the latest version) or codec/<name>@<version>."""
+    return f"{swarm_prefix(swarm)}/codec/{_segment(name)}" + ("" if version is None else f"@{int(version)}")
+
+
+def codec_ref(ref: str) -> tuple[str, int | None]:
+    """Returns (name, version or None) of a codec reference `name` or `name@version`; raises ValueError."""
+    name, at, version = str(ref).partition("@")
+    check_name(name, "codec")
+    if not at:
+        return name, None
+    if not version.isdigit() or not 1 <= int(version) < 10**9:
+        raise ValueError(f"codec version must be a positive integer: {ref!r}")
+    return name, int(version)
+
+
+def codec_version_key(swarm: str, name: str = "*") -> str:
+    return f"{swarm_prefix(swarm)}/codec-version/{_segment(name)}"
+
+
+def codec_upload_key(swarm: str, name: str = "*") -> str:
+    return f"{swarm_prefix(swarm)}/codec-upload/{_segment(name)}"
+
+
+def sample_key(swarm: str, agent: int | str = "*") -> str:
+    return f"{swarm_prefix(swarm)}/sample/{_segment(agent)}"
+
+
+def train_key(swarm: str) -> str:
+    return f"{swarm_prefix(swarm)}/train"
 
 
 def run_key(swarm: str) -> str:

@@ -129,6 +129,7 @@ class AgentStats(Message):
     plan_bytes: Count  # wire size of one own plan message
     invalid_other: Count = 0  # malformed state and run messages dropped
     cpu_s: Seconds = 0.0  # process CPU of the agent since its run began (every thread: Zenoh's too)
+    codec_version: Annotated[int, Field(ge=1, lt=10**9)] = 1  # version of the codec bundle this run uses
     sent_s: float
 
 
@@ -169,6 +170,7 @@ class RunControl(Message):
     codec: Name
     dt_s: Annotated[float, Field(gt=0.0)]
     started_s: float
+    plant: Annotated[str, Field(pattern=r"^[a-z]{1,32}$")] = "kinematic"  # the simulated robots (dmpc.plant)
     steps_done: Count = 0
     reason: Annotated[str, Field(max_length=200)] = ""
     lost: list[AgentId] = Field(default_factory=list, max_length=MAX_AGENTS)  # agents that vanished

@@ -9,12 +9,15 @@ without the password, is nothing. What each may do, in Zenoh's terms (flows are 
 
 | service | puts | subscribes to | queries | answers | liveliness |
 |---|---|---|---|---|---|
-| agent-i | plan/i, input/i, stats/i | plan/*, state, run | run, codec/* | - | alive/agent/i; watches alive/agent/* |
+| agent-i | plan/i, input/i, stats/i, sample/i | plan/*, state, run, codec-version/* | run, codec/*, codec-version/* | - | |
+| | | | | | alive/agent/i; |
+| | | | | | watches alive/agent/* |
 | simulator | state, run, stats/simulator | input/* | - | run | alive/simulator/0; watches alive/** |
 | metrics | nothing | run, stats/* | - | - | alive/metrics/0; watches alive/agent/* |
-| codec-server | nothing | - | - | codec/* | alive/codec-server/0; watches its own (health check) |
-| codec-trainer | nothing | everything of the swarm | codec/* | - | alive/codec-trainer/0 |
-| launcher | nothing | stats/simulator | - | - | watches alive/** (`dmpc swarm`) |
+| codec-server | codec-version/* | codec-upload/* | - | codec/*, codec-version/* | alive/codec-server/0; watches |
+| | | | | | its own (health check) |
+| codec-trainer | codec-upload/* | everything (sample/* is for it alone) | codec/*, codec-version/* | - | alive/codec-trainer/0 |
+| launcher | train | stats/simulator | - | - | watches alive/** (`dmpc swarm`) |
 | monitor | nothing | - | - | - | watches alive/** (health checks) |
 
 Every client may learn which key expressions others subscribe to (egress declare_subscriber on the
@@ -71,9 +74,11 @@ def _grants(swarm: str, name: str) -> list[Grant]:
     p = keys.swarm_prefix(swarm)
     if name.startswith("agent-"):
         i = int(name.split("-", 1)[1])
-        return (_publish(keys.plan_key(swarm, i), keys.input_key(swarm, i), keys.stats_key(swarm, i))
-                + _subscribe(keys.plan_key(swarm), keys.state_key(swarm), keys.run_key(swarm))
-                + _query(keys.run_key(swarm), keys.codec_key(swarm))
+        return (_publish(keys.plan_key(swarm, i), keys.input_key(swarm, i), keys.stats_key(swarm, i),
+                         keys.sample_key(swarm, i))
+                + _subscribe(keys.plan_key(swarm), keys.state_key(swarm), keys.run_key(swarm),
+                             keys.codec_version_key(swarm))
+                + _query(keys.run_key(swarm), keys.codec_key(swarm), keys.codec_version_key(swarm))
                 + _token(keys.alive_key(swarm, "agent", i)) + _watch(keys.alive_key(swarm, "agent")))
     if name == "simulator":
         return (_publish(keys.state_key(swarm), keys.run_key(swarm), keys.stats_key(swarm, "simulator"))
@@ -83,12 +88,15 @@ def _grants(swarm: str, name: str) -> list[Grant]:
         return (_subscribe(keys.run_key(swarm), keys.stats_key(swarm))
                 + _token(keys.alive_key(swarm, "metrics", 0)) + _watch(keys.alive_key(swarm, "agent")))
     if name == "codec-server":
-        return (_answer(keys.codec_key(swarm)) + _token(keys.alive_key(swarm, "codec-server", 0))
+        return (_answer(keys.codec_key(swarm), keys.codec_version_key(swarm))
+                + _publish(keys.codec_version_key(swarm)) + _subscribe(keys.codec_upload_key(swarm))
+                + _token(keys.alive_key(swarm, "codec-server", 0))
                 + _watch(keys.alive_key(swarm, "codec-server")))
     if name == "codec-trainer":
-        return _subscribe(f"{p}/**") + _query(keys.codec_key(swarm)) + _token(f"{p}/alive/codec-trainer/0")
+        return (_subscribe(f"{p}/**") + _publish(keys.codec_upload_key(swarm))
+                + _query(keys.codec_key(swarm), keys.codec_version_key(swarm)) + _token(f"{p}/alive/codec-trainer/0"))
     if name == "launcher":
-        return _subscribe(keys.stats_key(swarm, "simulator")) + _watch(f"{p}/alive/**")
+        return _publish(keys.train_key(swarm)) + _subscribe(keys.stats_key(swarm, "simulator")) + _watch(f"{p}/alive/**")
     if name == "monitor":
         return _watch(f"{p}/alive/**")
     raise ValueError(f"unknown service {name!r}; known: agent-<i>, {', '.join(SERVICES)}")

@@ -14,7 +14,9 @@ import argparse
 import importlib
 import json
 import sys
+from pathlib import Path
 
+from services.environment import configure_core
 from services.errors import UsageError
 
 # subcommand -> (module, function, one-line help); the module's function takes argv.
@@ -22,7 +24,8 @@ SERVICE_COMMANDS = {
     "agent": ("services.agent.main", "cli", "run one DMPC agent process on Zenoh"),
     "simulator": ("services.simulator.main", "cli", "run the plant simulator process on Zenoh"),
     "metrics": ("services.metrics.main", "cli", "run the metrics service (Prometheus, run records)"),
-    "codec-server": ("services.codec_trainer.main", "serve_cli", "serve codec bundles on Zenoh"),
+    "codec-server": ("services.codec_server.main", "cli", "serve codec bundles on Zenoh"),
+    "codec-trainer": ("services.codec_trainer.service", "cli", "the live codec trainer: learns from the swarm's plans, publishes new codec versions"),  # noqa: E501
     "codecs": ("services.codec_trainer.main", "codecs_cli", "list installed codecs"),
     "train": ("services.codec_trainer.main", "train_cli", "record data, train and export codecs"),
     "router": ("services.router", "main", "run a Zenoh router (a Python process; any Zenoh config file)"),
@@ -31,7 +34,7 @@ SERVICE_COMMANDS = {
     "fleet": ("services.fleet", "main", "start, check and stop the agents of a fleet file on their Docker hosts (Pis)"),
     "secure": ("services.secure", "main", "write the credentials of a secured swarm (CA, certificates, Zenoh configs)"),
     "swarm": ("services.swarm", "cli", "start a local multi-process swarm and run one scenario"),
-    "reproduce": ("services.results_doc", "cli", "reproduce the paper's tables and figures"),
+    "reproduce": ("tools.reproduce.report", "cli", "reproduce the paper's tables and figures"),
 }
 
 
@@ -92,7 +95,16 @@ def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
 
 
+def plot_into(run_dir: str | Path) -> list[str]:
+    """Returns the PNGs drawn into a run folder (tools.plots: the front door is the one runtime module that
+    reaches into the offline tools)."""
+    from tools.plots import plot_run
+
+    return [str(path) for path in plot_run(run_dir)]
+
+
 def main(argv: list[str] | None = None) -> int:
+    configure_core()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--version"]:
         print(f"dmpc {_version()}")
@@ -107,15 +119,11 @@ def main(argv: list[str] | None = None) -> int:
 
             summary = run_simulation(args)
             if args.out and args.plot:
-                from services.plots import plot_run
-
-                summary["plots"] = [str(p) for p in plot_run(args.out)]
+                summary["plots"] = plot_into(args.out)
             print(json.dumps(summary))
             return 0
         if args.command == "plot":
-            from services.plots import plot_run
-
-            for path in plot_run(args.run_dir):
+            for path in plot_into(args.run_dir):
                 print(path)
             return 0
     except UsageError as err:

@@ -102,9 +102,6 @@ class Node:
 
     def drain(self) -> None:
         """Handles every event already queued, without waiting."""
-        while True:
-            try:
-                event = self.events.get_nowait()
-            except queue.Empty:
-                return
-            self.handle(event)
+        events = self.events
+        while not events.empty():  # only this thread takes events: one seen here is still there to get
+            self.handle(events.get_nowait())

@@ -26,6 +26,7 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from schemas.keys import check_name
+from services.environment import configure_core
 
 S = TypeVar("S", bound="ConnectionSettings")
 Endpoints = Annotated[list[str], NoDecode]
@@ -200,6 +201,7 @@ def service_session(settings: ConnectionSettings, name: str) -> Iterator[tuple[z
 
 def run_cli(model: type[S], main, argv: list[str] | None, prog: str) -> int:
     """Parses settings and runs main(settings); returns the exit code (2 for bad settings, 130 on Ctrl-C)."""
+    configure_core()
     try:
         settings = parse_settings(model, argv, prog)
     except SettingsError as err:

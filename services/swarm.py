@@ -26,6 +26,7 @@ from pathlib import Path
 from dmpc.formation import DT_S
 from schemas import keys, wire
 from schemas.messages import StepRecord
+from services.environment import configure_core
 
 REPO = Path(__file__).resolve().parent.parent
 STOP_GRACE_S = 5.0
@@ -335,12 +336,13 @@ def cli(argv: list[str] | None = None) -> int:
     swarm.stop()
     summary["run_dir"] = str(options.out)
     if args.plot:
-        from services.plots import plot_run
+        from services.cli import plot_into
 
-        summary["plots"] = [str(path) for path in plot_run(options.out)]
+        summary["plots"] = plot_into(options.out)
     print(json.dumps(summary))
     return 0
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(cli())

@@ -5,6 +5,10 @@ import os
 import numpy as np
 import pytest
 
+from services.environment import configure_core
+
+configure_core()  # the core reads no environment: the kernel cache and DMPC_JIT of this test process
+
 
 @pytest.fixture(autouse=True)
 def global_state_unchanged():

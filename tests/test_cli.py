@@ -95,10 +95,10 @@ def test_every_option_has_help_text():
 
     missing = _undocumented(parser(), "dmpc")
     for module in ("services.router", "services.health", "services.dashboard", "services.fleet", "services.secure",
-                   "services.swarm", "services.reproduce"):
+                   "services.swarm", "tools.reproduce.main"):
         missing += _undocumented(importlib.import_module(module).parser(), module)
     for module, name in (("services.agent.config", "AgentConfig"), ("services.simulator.config", "SimulatorConfig"),
-                         ("services.metrics.config", "MetricsConfig"), ("services.codec_trainer.config", "ServeConfig")):
+                         ("services.metrics.config", "MetricsConfig"), ("services.codec_server.config", "CodecServerConfig")):
         model = getattr(importlib.import_module(module), name)
         missing += [f"{name}.{field}" for field, info in model.model_fields.items() if not info.description]
     assert missing == []

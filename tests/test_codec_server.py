@@ -20,8 +20,8 @@ from dmpc.baselines import DctCodec
 from dmpc.codec import make_codec
 from schemas import keys
 from schemas.codec import BundleError, decode_bundle, pack_bundle, unpack_bundle
-from services.codec_trainer.config import ServeConfig
-from services.codec_trainer.serve import main as serve_main
+from services.codec_server.config import CodecServerConfig
+from services.codec_server.main import main as serve_main
 
 
 def _free_port() -> int:
@@ -84,7 +84,7 @@ def test_bundle_round_trip_and_validation(models, tmp_path):
 
 def test_queryable_serves_bundles_to_a_second_session(models, tmp_path):
     port = _free_port()
-    config = ServeConfig(swarm="codectest", mode="peer", listen=[f"tcp/127.0.0.1:{port}"], no_multicast_scouting=True,
+    config = CodecServerConfig(swarm="codectest", mode="peer", listen=[f"tcp/127.0.0.1:{port}"], no_multicast_scouting=True,
                          models=models, log_level="error")
     stop = threading.Event()
     server = threading.Thread(target=serve_main, args=(config, stop), daemon=True)
@@ -162,7 +162,7 @@ def test_an_agent_refuses_a_forged_served_bundle_and_counts_it(models, tmp_path)
     sign_bundles(served, other_private)  # the codec server answers with a bundle the swarm did not sign
     port = _free_port()
     stop = threading.Event()
-    server = threading.Thread(target=serve_main, args=(ServeConfig(
+    server = threading.Thread(target=serve_main, args=(CodecServerConfig(
         swarm="signtest", mode="peer", listen=[f"tcp/127.0.0.1:{port}"], no_multicast_scouting=True, models=served,
         log_level="error"), stop), daemon=True)
     server.start()

@@ -8,6 +8,7 @@ import pytest
 
 from dmpc import compiled
 from dmpc.compiled import Compiled
+from services.environment import configure_core
 
 
 def _fn(name="k_test"):
@@ -16,10 +17,12 @@ def _fn(name="k_test"):
 
 
 @pytest.fixture
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("DMPC_CACHE_DIR", str(tmp_path))
+def cache(tmp_path):
+    before = compiled.build_cache()
+    compiled.configure(compiled.BuildCache(folder=tmp_path))
     compiled._compiler_id.cache_clear()
     yield tmp_path / "casadi"
+    compiled.configure(before)
     compiled._compiler_id.cache_clear()
 
 
@@ -40,36 +43,36 @@ def test_the_cached_object_names_the_machine_and_the_compiler(cache):
     assert not list(cache.glob("*.tmp")), "a temporary file was left behind"
 
 
-def test_without_a_compiler_a_precompiled_object_is_loaded(cache, monkeypatch):
+def test_without_a_compiler_a_precompiled_object_is_loaded(cache):
     Compiled(_fn())
-    monkeypatch.setenv("CC", "/nonexistent/cc")
+    configure_core({"DMPC_CACHE_DIR": str(cache.parent), "CC": "/nonexistent/cc"})
     kernel = Compiled(_fn())
     assert kernel.native
     _check(kernel)
 
 
-def test_an_object_of_another_machine_is_never_loaded(cache, monkeypatch):
+def test_an_object_of_another_machine_is_never_loaded(cache):
     Compiled(_fn())
     (path,) = cache.glob("*.so")
     path.rename(path.with_name(path.name.replace(f".{platform.machine()}.", ".othermachine.")))
-    monkeypatch.setenv("CC", "/nonexistent/cc")
+    configure_core({"DMPC_CACHE_DIR": str(cache.parent), "CC": "/nonexistent/cc"})
     kernel = Compiled(_fn())
     assert not kernel.native  # CasADi's virtual machine, same results
     _check(kernel)
 
 
-def test_another_compiler_compiles_its_own_object(cache, monkeypatch, tmp_path):
+def test_another_compiler_compiles_its_own_object(cache, tmp_path):
     Compiled(_fn())
     wrapper = tmp_path / "cc-wrapper"
     wrapper.write_text('#!/bin/sh\n[ "$1" = --version ] && { echo "wrapper 1.0"; exit 0; }\nexec gcc "$@"\n')
     wrapper.chmod(0o755)
-    monkeypatch.setenv("CC", str(wrapper))
+    compiled.configure(compiled.BuildCache(folder=cache.parent, cc=str(wrapper)))
     _check(Compiled(_fn()))
     assert len({p.name.rsplit(".", 3)[2] for p in cache.glob("*.so")}) == 2
 
 
-def test_dmpc_jit_0_runs_the_virtual_machine(cache, monkeypatch):
-    monkeypatch.setenv("DMPC_JIT", "0")
+def test_dmpc_jit_0_runs_the_virtual_machine(cache):
+    configure_core({"DMPC_CACHE_DIR": str(cache.parent), "DMPC_JIT": "0"})
     kernel = Compiled(_fn())
     assert not kernel.native and not list(cache.glob("*.so"))
     _check(kernel)
@@ -78,6 +81,8 @@ def test_dmpc_jit_0_runs_the_virtual_machine(cache, monkeypatch):
 _CONCURRENT = """
 import sys, numpy as np, casadi as ca
 from dmpc.compiled import Compiled
+from services.environment import configure_core
+configure_core()
 x = ca.SX.sym("x", 3)
 k = Compiled(ca.Function("k_race", [x], [ca.sumsqr(x) * ca.sin(x[0]), ca.jacobian(ca.sin(x) * x[2], x)]))
 print(k.native, float(k(np.array([0.3, -1.2, 2.0]))[0][0, 0]))

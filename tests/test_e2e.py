@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parent.parent
 @pytest.mark.e2e
 @pytest.mark.skipif(os.geteuid() != 0, reason="installs and starts Docker: needs root")
 def test_compose_swarm_end_to_end():
-    proc = subprocess.run([sys.executable, "-m", "services.e2e"], cwd=REPO, capture_output=True, text=True, timeout=3600)
+    proc = subprocess.run([sys.executable, "-m", "tools.e2e"], cwd=REPO, capture_output=True, text=True, timeout=3600)
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert proc.returncode == 0, result.get("error") or proc.stderr[-3000:]
     assert result["agents"] == 4 and result["steps"] > 0 and result["info_received"] > 0.5
@@ -43,7 +43,7 @@ def _record(steps=50, drop=None, missing=None):
 
 
 def test_check_record_reads_a_complete_run():
-    from services.e2e import check_record
+    from tools.e2e import check_record
 
     run = check_record(_record(), 4)
     assert run["steps"] == 50 and run["skipped"] == 0 and run["per_agent"]["3"]["sent"] == 150
@@ -51,7 +51,7 @@ def test_check_record_reads_a_complete_run():
 
 
 def test_check_record_refuses_lost_statistics_but_counts_a_skipped_step():
-    from services.e2e import E2EError, check_record
+    from tools.e2e import E2EError, check_record
 
     with pytest.raises(E2EError, match="without an agent's statistics"):
         check_record(_record(drop=(7, "2")), 4)

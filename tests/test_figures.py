@@ -2,7 +2,7 @@
 
     .venv/bin/python -m pytest tests/test_figures.py -q
 
-Checked with matplotlib's own extents (services.figures.figure_defects), on figures drawn from records
+Checked with matplotlib's own extents (tools.reproduce.figures.figure_defects), on figures drawn from records
 shaped like the paper-scale runs: every codec, N = 2..6, H = 18..30, the channel table's configurations.
 """
 
@@ -15,8 +15,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from dmpc.codec import codec_names  # noqa: E402
-from services.figures import CODEC_ORDER, codec_style, figure_defects  # noqa: E402
-from services.reproduce import HORIZONS, PAPER_CHANNEL, VARIABLE_H, cdf_figure, channel_figure, value_figure  # noqa: E402
+from tools.reproduce.figures import CODEC_ORDER, codec_style, figure_defects  # noqa: E402
+from tools.reproduce.main import HORIZONS, PAPER_CHANNEL, VARIABLE_H, cdf_figure, channel_figure, value_figure  # noqa: E402
 
 CODECS = [c for c in CODEC_ORDER if c in codec_names()]
 

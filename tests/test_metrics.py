@@ -38,13 +38,11 @@ def test_a_late_last_step_still_lands_in_its_own_run(tmp_path):
     config = MetricsConfig(swarm="metrics-test", out=tmp_path, runs=2, no_multicast_scouting=True, metrics_port=0)
     with zenoh.open(conf) as session:
         node = MetricsNode(config, session, logging.getLogger("test"))
-        events = [("run", _run("r-0", "start")), ("step", _step("r-0", 0)), ("step", _step("r-0", 1)),
-                  ("run", _run("r-0", "stop")), ("run", _run("r-1", "start")),
-                  ("step", _step("r-0", 2)),  # r-0's last step, after r-1 began
-                  ("step", _step("r-1", 0)), ("step", _step("r-1", 1)), ("step", _step("r-1", 2)),
-                  ("run", _run("r-1", "stop"))]
-        for event in events:
-            node._handle(event)
+        messages = [_run("r-0", "start"), _step("r-0", 0), _step("r-0", 1), _run("r-0", "stop"), _run("r-1", "start"),
+                    _step("r-0", 2),  # r-0's last step, after r-1 began
+                    _step("r-1", 0), _step("r-1", 1), _step("r-1", 2), _run("r-1", "stop")]
+        for msg in messages:
+            node.receive(msg)
         node.close_all()
     for run_id in ("r-0", "r-1"):
         summary = json.loads((tmp_path / run_id / "summary.json").read_text())

@@ -1,4 +1,4 @@
-"""The swarm on rate-limited links in network namespaces (services.netns_swarm); needs root.
+"""The swarm on rate-limited links in network namespaces (tools.netns_swarm); needs root.
 
     .venv/bin/python -m pytest tests/test_netns.py -q
 """
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from services.netns_swarm import Topology, namespaces_with_prefix, rate_bits_per_s, run_one
 from services.swarm import SwarmOptions
+from tools.netns_swarm import Topology, namespaces_with_prefix, rate_bits_per_s, run_one
 
 
 def _netns_usable() -> bool:

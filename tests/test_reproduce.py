@@ -13,8 +13,9 @@ import json
 import numpy as np
 import pytest
 
-from services import reproduce, results_doc
-from services.reproduce import CHANNEL, T_END_S, VARIABLE_H, Job, jobs_for, report, run_batch, run_jobs
+from tools.reproduce import main as reproduce
+from tools.reproduce import report as results_doc
+from tools.reproduce.main import CHANNEL, T_END_S, VARIABLE_H, Job, jobs_for, report, run_batch, run_jobs
 
 
 def _mean(records, codec, key="final_cost"):
@@ -116,7 +117,7 @@ def _h20_records(shred_value):
 
 
 def test_results_findings_follow_the_numbers():
-    from services.results_doc import findings
+    from tools.reproduce.report import findings
 
     good = " ".join(findings({"table-h20": _h20_records(1e-8)}))
     assert "(holds, as in the paper)" in good and "dct10" in good
@@ -125,7 +126,7 @@ def test_results_findings_follow_the_numbers():
 
 
 def test_results_document_has_every_section_and_its_figure(tmp_path):
-    from services.results_doc import write
+    from tools.reproduce.report import write
 
     out_root, docs = tmp_path / "results", tmp_path / "docs" / "RESULTS.md"
     recs = _h20_records(1e-8)
@@ -140,7 +141,7 @@ def test_results_document_has_every_section_and_its_figure(tmp_path):
 
 
 def test_results_document_includes_the_paper_scale_run_only_when_there_is_one(tmp_path):
-    from services.results_doc import write
+    from tools.reproduce.report import write
 
     out_root, docs = tmp_path / "results", tmp_path / "docs" / "RESULTS.md"
     recs = _h20_records(1e-8)

@@ -10,6 +10,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
+from schemas import keys
 from services.settings import ConnectionSettings
 
 
@@ -19,7 +20,10 @@ class AgentConfig(ConnectionSettings):
     agent_id: int = Field(..., ge=0, lt=64, description="this agent's index i in the formation")
     agents: int = Field(..., ge=2, le=64, description="number of robots N in the formation")
     horizon: int = Field(20, ge=1, le=128, description="prediction horizon H")
-    codec: str = Field("none", description="codec name; fetched from dmpc/<swarm>/codec/<name>, else models/")
+    codec: str = Field("none", description="codec name (name@version pins one version); fetched from "
+                                            "dmpc/<swarm>/codec/<name>, else models/; newer versions at run boundaries")
+    sample_every: int = Field(0, ge=0, description="publish one raw plan in this many on sample/<i>, for the live "
+                                                  "codec trainer (0: none)")
     models: Path | None = Field(None, description="local folder of codec bundles (default: the shipped models/)")
     codec_query_timeout_s: float = Field(2.0, ge=0, description="how long to wait for the codec queryable (0: skip)")
     codec_public_key: Path | None = Field(
@@ -36,6 +40,12 @@ class AgentConfig(ConnectionSettings):
     @classmethod
     def _no_key(cls, value):
         return None if value == "" else value  # DMPC_CODEC_PUBLIC_KEY="" (the insecure override): no check
+
+    @field_validator("codec")
+    @classmethod
+    def _codec_ref(cls, value: str) -> str:
+        keys.codec_ref(value)  # raises ValueError: a name, or name@version
+        return value
 
     @model_validator(mode="after")
     def _index_in_formation(self) -> AgentConfig:

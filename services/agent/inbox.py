@@ -14,6 +14,7 @@ from collections import Counter
 
 import numpy as np
 
+from dmpc.agent import shift_plans
 from dmpc.exchange import PlanBook
 
 OUTCOMES = ("in_time", "late", "stale", "invalid")
@@ -25,6 +26,7 @@ class Inbox:
 
     def __init__(self, index: int, agents: int, horizon: int):
         self.index, self.agents = index, agents
+        self._peers = [j for j in range(agents) if j != index]
         self.book = PlanBook((agents,), horizon)  # [sender]
         self.pending: dict[tuple[int, int], dict[int, np.ndarray]] = {}  # (t, p) -> peer -> plan
         self.seen: set[tuple[int, int, int]] = set()  # (peer, t, p) already offered
@@ -33,7 +35,7 @@ class Inbox:
         self.counts: Counter[tuple[int | str, str]] = Counter()  # (peer, outcome) -> plans
 
     def peers(self) -> list[int]:
-        return [j for j in range(self.agents) if j != self.index]
+        return list(self._peers)
 
     def offer(self, peer: int, t: int, p: int, plan: np.ndarray) -> str:
         """Takes a valid plan of `peer`; returns its outcome now: `pending` (counted when used), `late` or `stale`."""
@@ -61,13 +63,13 @@ class Inbox:
     def missing(self, t: int, p: int, peers: list[int] | None = None) -> list[int]:
         """Returns the peers (of `peers`, default all) whose plan of iteration (t, p) has not arrived."""
         have = self.pending.get((t, p), {})
-        return [j for j in (self.peers() if peers is None else peers) if j not in have]
+        return [j for j in (self._peers if peers is None else peers) if j not in have]
 
     def close(self, t: int, p: int) -> dict[int, np.ndarray]:
         """Ends iteration (t, p): returns the best plan of every peer for step t (the own block excluded)."""
         this = self.pending.get((t, p), {})
         later = sorted(k for k in self.pending if k > (t, p))
-        for peer in self.peers():
+        for peer in self._peers:
             if peer in this:
                 self._count(peer, "in_time")
                 self._put(peer, t, p, this[peer])
@@ -76,8 +78,8 @@ class Inbox:
                 if peer in self.pending[key]:
                     self._put(peer, *key, self.pending[key][peer])
                     break
-        self.expected += len(self.peers())
-        self.closed = (t, p)
+        self.expected += len(self._peers)
+        new_step, self.closed = t != self.closed[0], (t, p)
         for key in [k for k in self.pending if k <= (t, p)]:
             for peer in self.pending.pop(key):
                 if key < (t, p):  # an iteration this agent skipped: it arrived but was never used in time
@@ -85,14 +87,15 @@ class Inbox:
         for key in [k for k in self.pending if k[0] > t + 1]:  # offered before anchoring, too far ahead
             for peer in self.pending.pop(key):
                 self._count(peer, "invalid")
-        self.seen = {s for s in self.seen if s[1] >= t - 1}
-        best = self.book.best(t)
-        return {j: best[j] for j in np.flatnonzero(self.book.held())}
+        if new_step:  # older entries are stale by their step alone (`offer`); forget them once per step
+            self.seen = {s for s in self.seen if s[1] >= t - 1}
+        # PlanBook.best(t), for the senders held only: plain ints, one shift where a plan is of an older step
+        plans = self.book.plans
+        return {j: plans[j] if held == t else shift_plans(plans[j], t - held)
+                for j, held in enumerate(self.book.t.tolist()) if held >= 0}
 
     def _put(self, peer: int, t: int, p: int, plan: np.ndarray) -> None:
-        mask = np.zeros(self.agents, dtype=bool)
-        mask[peer] = True
-        self.book.put(mask, plan, t, p)
+        self.book.put_one(peer, plan, t, p)
 
     def total(self, outcome: str) -> int:
         return sum(n for (_, o), n in self.counts.items() if o == outcome)

@@ -4,22 +4,28 @@
     python -m services.agent --help
 
 Per time step (state t from the simulator), p_bar times: propose -> encode (batch 1) -> publish
-plan/<i> -> wait for the peers' plans -> decode each (batch 1) -> best information (`Inbox`) ->
-combine; then publish input/<i> and stats/<i>. Timing (from the run message):
+plan/<i> -> wait for the peers' plans -> decode them (one codec call for all the plans of a wait) ->
+best information (`Inbox`) -> combine; then publish input/<i> and stats/<i>. Timing (from the run message):
 - sync: wait until every live peer's plan of iteration p is there, or `sync_timeout_s`.
 - realtime: iteration p of step t ends at tick + (p + 1) (dt - guard) / p_bar; at half of that
   budget, if a plan is missing, republish the own plan once; at the deadline go on with what is there.
 Zenoh callbacks only queue the samples (services.node); decoding and solving happen on the main thread.
+A plan message is validated when it is handled and its payload decoded when the wait ends, with every
+other payload of that wait in one batch (a batch size is used only once it has decoded bit for bit as
+one at a time, so the numbers are those of `dmpc simulate`). Before it announces itself the agent plays
+one throwaway iteration (`warm_up`), and its Zenoh runtimes share one thread (`ZENOH_RUNTIME`).
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import tempfile
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,9 +36,10 @@ from dmpc.agent import Agent, SolverConfig
 from dmpc.codec import Codec, CodecError, make_codec
 from dmpc.formation import InputBox
 from dmpc.onnx_codec import default_models_dir
-from dmpc.problem import FormationProblem
+from dmpc.problem import FormationProblem, warm_up
 from schemas import keys, wire
-from schemas.messages import AgentStats, Input, Plan, RunControl, State
+from schemas.codec import CodecVersion, PlanSample
+from schemas.messages import MAX_PAYLOAD_BYTES, AgentStats, Input, RunControl, State
 from services.agent import telemetry as tm
 from services.agent.config import AgentConfig
 from services.agent.inbox import OUTCOMES, Inbox
@@ -41,6 +48,12 @@ from services.settings import log_dropped, run_cli, service_session
 
 BOX_SLACK = 2.0  # a decoded plan beyond twice the input box is hostile, not a codec error
 MAX_RUN_QUERIES = 100  # states of unknown runs we ask the simulator about (bounded: states can be forged)
+# Zenoh's runtimes (RON, see the zenoh-runtime crate) handed over to one with one worker: two threads instead
+# of six. An agent sends and receives a few small messages per iteration, and on a shared CPU every thread
+# woken costs more than it carries (tools/bench/agent.py: 6 % less CPU per iteration, info received no
+# lower). A ZENOH_RUNTIME of the environment wins.
+ZENOH_RUNTIME = "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
+MAX_UNDECODED = 64  # plans held for one batched decode; a flood is decoded (and counted) as it comes
 
 
 @dataclass
@@ -53,33 +66,48 @@ class StepTimes:
     decode_s: float = 0.0
 
 
+def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Returns whether two decoded plans (or refusals, None) are equal bit for bit."""
+    return (a is None and b is None) or (a is not None and b is not None and a.tobytes() == b.tobytes())
+
+
 class CodecRefused(Exception):
     """No codec bundle signed by the swarm's key: the agent cannot run (exit code 2)."""
 
 
+def codec_version(codec: Codec) -> int:
+    """Returns the version of a codec's bundle (its manifest's "version"; 1 for bundles from before versions
+    and for codecs without a bundle)."""
+    manifest = getattr(codec, "manifest", None) or {}
+    version = manifest.get("version", 1)
+    return version if isinstance(version, int) and version >= 1 else 1
+
+
 def load_codec(config: AgentConfig, session: zenoh.Session, log) -> Codec:
-    """Returns the codec: the bundle from dmpc/<swarm>/codec/<name> if served, else the local models/.
+    """Returns the codec: the bundle from dmpc/<swarm>/codec/<name>[@<version>] if served, else the local models/.
 
     With --codec-public-key, a bundle (served or local) must carry the swarm's signature of its manifest;
-    a refused one is counted (dmpc_codec_bundles_refused_total) and logged, and with none left CodecRefused."""
+    a refused one is counted (dmpc_codec_bundles_refused_total) and logged, and with none left CodecRefused.
+    A pinned version (`--codec shred@2`) is taken from the codec server or from a local bundle of that version."""
     from schemas.codec import SIGNATURE_FILE, BundleError, verify_manifest
 
+    name, pinned = keys.codec_ref(config.codec)
     local = Path(config.models) if config.models else None
     public_key = config.codec_public_key.read_bytes() if config.codec_public_key else None
-    ids = (config.swarm, config.codec, str(config.agent_id))
-    if config.codec != "none" and config.codec_query_timeout_s > 0:
+    ids = (config.swarm, name, str(config.agent_id))
+    if name != "none" and config.codec_query_timeout_s > 0:
         try:
-            fetched = _fetch_codec(config, session, public_key)
+            fetched = fetch_codec(session, config.swarm, name, pinned, config.codec_query_timeout_s, public_key)
             if fetched is not None:
-                log.info("codec %s fetched from %s%s", config.codec, keys.codec_key(config.swarm, config.codec),
-                         ", signature verified" if public_key else "")
+                log.info("codec %s@%d fetched from %s%s", name, codec_version(fetched),
+                         keys.codec_key(config.swarm, name, pinned), ", signature verified" if public_key else "")
                 return fetched
         except BundleError as err:
             tm.CODEC_BUNDLES_REFUSED.labels(*ids, "served").inc()
             log.warning("codec %s from the queryable refused (%s); trying local models", config.codec, err)
         except (CodecError, ImportError, ValueError, OSError) as err:
             log.warning("codec %s from the queryable unusable (%s); using local models", config.codec, err)
-    folder = (local or default_models_dir()) / config.codec
+    folder = (local or default_models_dir()) / name
     if public_key is not None and (folder / "manifest.json").exists():  # a learned codec's files: check them
         sig = folder / SIGNATURE_FILE
         try:
@@ -89,21 +117,28 @@ def load_codec(config: AgentConfig, session: zenoh.Session, log) -> Codec:
             raise CodecRefused(f"codec {config.codec}: local bundle {folder} refused ({err}); sign it with "
                                "`dmpc secure sign-codecs` or serve a signed one") from None
     elif public_key is None and (folder / "manifest.json").exists():
-        log.warning("codec %s: bundle signatures not checked (no --codec-public-key)", config.codec)
-    return make_codec(config.codec, InputBox(), local)
+        log.warning("codec %s: bundle signatures not checked (no --codec-public-key)", name)
+    codec = make_codec(name, InputBox(), local)
+    if pinned is not None and codec_version(codec) != pinned:
+        raise CodecError(f"codec {config.codec}: not served, and the local bundle is version {codec_version(codec)}")
+    return codec
 
 
-def _fetch_codec(config: AgentConfig, session: zenoh.Session, public_key: bytes | None) -> Codec | None:
-    """Returns the codec of the first bundle the codec server answers with (verified, given the key), or None."""
-    from schemas.codec import unpack_bundle
+def fetch_codec(session: zenoh.Session, swarm: str, name: str, version: int | None, timeout_s: float,
+                public_key: bytes | None) -> Codec | None:
+    """Returns the codec of the first bundle the codec server answers codec/<name>[@<version>] with (verified,
+    given the key; of that version, when asked for one), or None when nothing answers."""
+    from schemas.codec import BundleError, unpack_bundle
 
-    for reply in session.get(keys.codec_key(config.swarm, config.codec), timeout=config.codec_query_timeout_s):
+    for reply in session.get(keys.codec_key(swarm, name, version), timeout=timeout_s):
         if reply.ok is None:
             continue
         root = Path(tempfile.mkdtemp(prefix="dmpc-codec-"))
-        (root / config.codec).mkdir()
-        unpack_bundle(reply.ok.payload.to_bytes(), root / config.codec, public_key)
-        return make_codec(config.codec, InputBox(), root)
+        (root / name).mkdir()
+        manifest = unpack_bundle(reply.ok.payload.to_bytes(), root / name, public_key)
+        if version is not None and manifest.get("version", 1) != version:
+            raise BundleError(f"asked for {name}@{version}, the server answered version {manifest.get('version', 1)}")
+        return make_codec(name, InputBox(), root)
     return None
 
 
@@ -115,14 +150,19 @@ class AgentNode(Node):
         self.config, self.codec, self.log = config, codec, log
         self.index, self.agents, self.horizon = config.agent_id, config.agents, config.horizon
         self.problem = FormationProblem(self.agents, self.horizon, box=InputBox())
-        self.ids = (config.swarm, config.codec, str(self.index))  # telemetry.IDS
+        self.codec_name, self.pinned = keys.codec_ref(config.codec)  # `shred@2` pins version 2
+        self.codec_version = self.announced = codec_version(codec)  # in use; the newest the codec server announced
+        self.ids = (config.swarm, self.codec_name, str(self.index))  # telemetry.IDS
         tm.declare(self.ids, [j for j in range(self.agents) if j != self.index], OUTCOMES)
         self.metric = tm.bound(self.ids)
         self.stopping = threading.Event()
         self.alive: set[int] = set()
         self.latent_dtype = np.dtype(codec.latent_dtype).newbyteorder("<")
         self.latent_size = codec.latent_size(self.horizon)
+        self.plan_bound = BOX_SLACK * self.problem.box.upper  # (2,)
         self.inbox = Inbox(self.index, self.agents, self.horizon)
+        self.received: list[wire.PlanFields] = []  # valid plan messages whose payloads are not decoded yet, in arrival order
+        self.batch_exact: dict[int, bool] = {}  # batch size -> decoding that many at once equals one at a time
         self.reported: Counter[tuple[int | str, str]] = Counter()  # outcomes already on Prometheus
         self.run: RunControl | None = None
         self.next_state: State | None = None
@@ -143,7 +183,11 @@ class AgentNode(Node):
         self.input_pub = session.declare_publisher(keys.input_key(swarm, self.index),
                                                    congestion_control=zenoh.CongestionControl.BLOCK)
         self.stats_pub = session.declare_publisher(keys.stats_key(swarm, self.index))
+        self.sample_pub = session.declare_publisher(keys.sample_key(swarm, self.index)) if config.sample_every else None
+        if self.codec_name != "none" and self.pinned is None:  # newer versions are fetched between runs
+            self.subscribe("codec_version", keys.codec_version_key(swarm, self.codec_name))
         self.subscribe("plan", keys.plan_key(swarm), remote_only=True)  # not our own plans back
+        self.plan_keys = {keys.plan_key(swarm, j): j for j in range(self.agents)}  # key -> agent, looked up once
         self.subscribe("state", keys.state_key(swarm))
         self.subscribe("run", keys.run_key(swarm))
         self.watch_alive(keys.alive_key(swarm, "agent"))
@@ -165,6 +209,15 @@ class AgentNode(Node):
                 self._receive_run(wire.decode(event.payload, RunControl))
             except wire.WireError as err:
                 self._bad("run", err)
+        elif event.topic == "codec_version":
+            try:
+                announced = wire.decode(event.payload, CodecVersion)
+            except wire.WireError as err:
+                self._bad("codec_version", err)
+                return
+            if announced.name == self.codec_name and announced.version > self.announced:
+                self.announced = announced.version
+                self.log.info("codec %s@%d announced; fetched before the next run", announced.name, announced.version)
 
     def _bad(self, key: str, err: Exception) -> None:
         tm.INVALID_MESSAGES.labels(*self.ids, key).inc()
@@ -172,11 +225,13 @@ class AgentNode(Node):
         log_dropped(self.log, key, err)
 
     def _on_plan(self, event: Received) -> None:
-        peer = keys.agent_of(event.key)
+        peer = self.plan_keys.get(event.key)
+        if peer is None:
+            peer = keys.agent_of(event.key)
         if peer == self.index:
             return  # our own publication (a remote_only subscriber should not see it)
         try:
-            msg = wire.decode(event.payload, Plan)
+            msg = wire.decode_plan(event.payload)
             if msg.agent != peer:
                 raise wire.WireError(f"agent id {msg.agent} does not match key {event.key}")
             if msg.agent >= self.agents:
@@ -187,7 +242,9 @@ class AgentNode(Node):
             self.inbox.invalid(peer if self._peer_label(peer) != "unknown" else "unknown")
             log_dropped(self.log, "plan", err)
             return
-        self._receive_plan(msg)
+        self.received.append(msg)  # decoded when the wait ends (`wait`), with the others that came meanwhile
+        if len(self.received) >= MAX_UNDECODED:
+            self._decode_received()
 
     def _on_state(self, event: Received) -> None:
         try:
@@ -240,16 +297,42 @@ class AgentNode(Node):
             return
         self.run, self.next_state, self.stop_seen = msg, None, False
 
-    def _receive_plan(self, msg: Plan) -> None:
+    def wait(self, until: float, done: Callable[[], bool] = lambda: False) -> bool:
+        """Node.wait, then the plans it received decoded and offered to the inbox; returns done() after that.
+
+        While waiting, a plan not decoded yet counts as arrived (`_missing`); one that then decodes to
+        nothing valid is missing again, and the wait goes on until the deadline."""
+        while True:
+            held = super().wait(until, done)
+            if not self.received:
+                return held
+            self._decode_received()
+            if done() or time.monotonic() >= until:
+                return done()
+
+    def _decode_received(self) -> None:
+        """Decodes the payloads of the plans received since the last call (one codec call), then offers them
+        to the inbox in the order they came."""
+        messages, self.received = self.received, []
         started = time.perf_counter()
-        plan = self._decode(msg.payload)
+        plans = self._decode_all([msg.payload for msg in messages])
         elapsed = time.perf_counter() - started
-        self.metric.decode_seconds.observe(elapsed)
+        for _ in messages:
+            self.metric.decode_seconds.observe(elapsed / len(messages))
         self.step_times.decode_s += elapsed
-        if plan is None:
-            self.inbox.invalid(msg.agent)
-        else:
-            self.inbox.offer(msg.agent, msg.t, msg.p, plan)
+        for msg, plan in zip(messages, plans, strict=True):
+            if plan is None:
+                self.inbox.invalid(msg.agent)
+            else:
+                self.inbox.offer(msg.agent, msg.t, msg.p, plan)
+
+    def _missing(self, t: int, p: int, peers: list[int] | None = None) -> list[int]:
+        """Returns the peers (of `peers`, default all) with no plan of (t, p) in the inbox or waiting to be decoded."""
+        missing = self.inbox.missing(t, p, peers)
+        if missing and self.received:
+            queued = {msg.agent for msg in self.received if msg.t == t and msg.p == p}
+            missing = [j for j in missing if j not in queued]
+        return missing
 
     def _report_outcomes(self) -> None:
         """Brings dmpc_plans_received_total up to the inbox's counts (in_time is only known at close)."""
@@ -261,20 +344,107 @@ class AgentNode(Node):
 
     def _decode(self, payload: bytes) -> np.ndarray | None:
         """Returns the plan (H, 2) a payload decodes to, or None if it is not a valid latent."""
-        if len(payload) != self.latent_size * self.latent_dtype.itemsize:
-            return None
-        latents = np.frombuffer(payload, dtype=self.latent_dtype).reshape(1, self.latent_size)
+        return self._decode_all([payload])[0]
+
+    def _decode_all(self, payloads: list[bytes]) -> list[np.ndarray | None]:
+        """Returns the plan (H, 2) each payload decodes to, None where it is not a valid latent."""
+        plans: list[np.ndarray | None] = [None] * len(payloads)
+        rows = [k for k, b in enumerate(payloads) if len(b) == self.latent_size * self.latent_dtype.itemsize]
+        if not rows:
+            return plans
+        latents = np.frombuffer(b"".join(payloads[k] for k in rows), dtype=self.latent_dtype)
+        for k, plan in zip(rows, self._decode_latents(latents.reshape(len(rows), self.latent_size)), strict=True):
+            plans[k] = plan
+        return plans
+
+    def _decode_latents(self, latents: np.ndarray) -> list[np.ndarray | None]:
+        """Returns the plans of latents (B, L), None for each invalid one: in one codec call where that
+        batch size decodes bit for bit as one at a time (checked on its first batch), else one at a time."""
+        size = len(latents)
+        if size == 1 or self.batch_exact.get(size) is False:
+            return [self._decode_one(z) for z in latents]
         try:
-            plan = self.codec.decode(latents, self.horizon)[0]
+            batch = self.codec.decode(latents, self.horizon)  # (B, H, 2)
+        except CodecError:  # one of them is invalid: find which, one at a time
+            return [self._decode_one(z) for z in latents]
+        inside = np.abs(batch) <= self.plan_bound  # (B, H, 2); NaN and Inf fail too
+        plans = list(batch) if inside.all() else [plan if ok else None
+                                                  for plan, ok in zip(batch, inside.all(axis=(1, 2)), strict=True)]
+        if size not in self.batch_exact:
+            alone = [self._decode_one(z) for z in latents]
+            self.batch_exact[size] = all(_same(a, b) for a, b in zip(alone, plans, strict=True))
+            return alone
+        return plans
+
+    def _decode_one(self, latent: np.ndarray) -> np.ndarray | None:
+        """Returns the plan (H, 2) of one latent (L,), or None if it is invalid or beyond the input box."""
+        try:
+            plan = self.codec.decode(latent[None], self.horizon)[0]
         except CodecError:
             return None
-        if not np.all(np.isfinite(plan)) or np.any(np.abs(plan) > BOX_SLACK * self.problem.box.upper):
-            return None
-        return plan
+        return plan if (np.abs(plan) <= self.plan_bound).all() else None  # NaN and Inf fail too
 
     # --- the run ---
+    def warm_up(self) -> None:
+        """Plays one iteration of a throwaway agent: kernels loaded (compiled the first time), codec sessions
+        and every batch size of the peers' plans run once, so that the first step of a run costs (and takes)
+        what every other step does."""
+        warm_up(self.agents, self.horizon, agent_only=True)
+        formation = np.column_stack([np.arange(self.agents) - (self.agents - 1) / 2, np.zeros(self.agents)])
+        agent = Agent(self.index, self.problem, np.zeros(3), formation,
+                      SolverConfig(direction=self.config.direction, combination=self.config.combination))
+        agent.begin_step(np.column_stack([formation - 3.0, np.zeros(self.agents)]))
+        candidate = agent.propose()
+        plans = candidate[None] * np.linspace(1.0, -1.0, self.agents - 1)[:, None, None]  # (N - 1, H, 2), distinct
+        payloads = [np.ascontiguousarray(self.codec.encode(plan[None]), dtype=self.latent_dtype).tobytes()
+                    for plan in plans]
+        for size in range(1, len(payloads) + 1):
+            self._decode_all(payloads[:size])
+        agent.combine({self.index: candidate})
+
+    def _update_codec(self) -> None:
+        """Between runs: switches to the newest announced version of the codec, if it fetches and checks out."""
+        if self.announced <= self.codec_version:
+            return
+        from schemas.codec import BundleError
+
+        public_key = self.config.codec_public_key.read_bytes() if self.config.codec_public_key else None
+        try:
+            codec = fetch_codec(self.session, self.config.swarm, self.codec_name, self.announced,
+                                max(self.config.codec_query_timeout_s, 1.0), public_key)
+            if codec is None:
+                raise CodecError("the codec server did not answer")
+            if not codec.supports(self.horizon) or codec.latent_size(self.horizon) * codec.latent_dtype.itemsize > \
+                    MAX_PAYLOAD_BYTES:
+                raise CodecError(f"it does not support horizon {self.horizon}")
+        except BundleError as err:
+            tm.CODEC_BUNDLES_REFUSED.labels(*self.ids, "served").inc()
+            self.log.warning("codec %s@%d refused (%s); staying on version %d", self.codec_name, self.announced, err,
+                             self.codec_version)
+            self.announced = self.codec_version
+            return
+        except (CodecError, ValueError, OSError) as err:
+            self.log.warning("codec %s@%d unusable (%s); staying on version %d", self.codec_name, self.announced, err,
+                             self.codec_version)
+            self.announced = self.codec_version
+            return
+        self.codec, self.codec_version = codec, self.announced
+        self.latent_dtype = np.dtype(codec.latent_dtype).newbyteorder("<")
+        self.latent_size = codec.latent_size(self.horizon)
+        self.batch_exact = {}
+        self.warm_up()
+        self.log.info("codec %s@%d in use from this run on", self.codec_name, self.codec_version)
+
+    def _publish_sample(self, run: RunControl, t: int, p: int, plan: np.ndarray) -> None:
+        """Publishes one raw plan for the live codec trainer (sample/<i>)."""
+        sample = PlanSample(run_id=run.run_id, agent=self.index, agents=self.agents, t=t, p=p,
+                            codec=f"{self.codec_name}@{self.codec_version}", plant=run.plant,
+                            plan=np.ascontiguousarray(plan, dtype="<f8").tobytes(), sent_s=time.time())
+        self.sample_pub.put(wire.encode(sample))
+
     def serve(self) -> int:
         """Plays runs until `runs` are done or the process is stopped; returns the exit code."""
+        self.warm_up()  # before announcing this agent: a run starts only when every agent is ready
         token = self.session.liveliness().declare_token(keys.alive_key(self.config.swarm, "agent", self.index))
         self.log.info("agent %d of %d alive (codec %s, H=%d)", self.index, self.agents, self.codec.name, self.horizon)
         done = 0
@@ -285,6 +455,7 @@ class AgentNode(Node):
                     self.wait(time.monotonic() + 0.2, lambda: bool(self.to_ask) or self.stopping.is_set())
                     continue
                 run = self.run
+                self._update_codec()  # at a run boundary only, never mid-run
                 self.play(run)
                 done += 1
                 if self.run is run:  # else a new run came in meanwhile: play it next
@@ -346,13 +517,15 @@ class AgentNode(Node):
             latent = self.codec.encode(candidate[None])  # (1, L)
             payload = np.ascontiguousarray(latent, dtype=self.latent_dtype).tobytes()
             encoded = time.perf_counter()
-            message = self._publish_plan(t, p, payload, republish=False)
+            data = self._publish_plan(t, p, payload, republish=False)
+            if self.sample_pub is not None and self.sent % self.config.sample_every == 0:
+                self._publish_sample(run, t, p, candidate)
             own = candidate
             if agent.config.policy == "consistent":
                 rebuilt = self._decode(payload)
                 own = rebuilt if rebuilt is not None else candidate
             if realtime:
-                self._wait_realtime(t, p, tick + (p + 1) * budget_s, budget_s, message)
+                self._wait_realtime(t, p, tick + (p + 1) * budget_s, budget_s, payload)
             else:
                 self._wait_sync(t, p)
             combining = time.perf_counter()
@@ -372,12 +545,11 @@ class AgentNode(Node):
         now = time.time()
         self.input_pub.put(wire.encode(Input(agent=self.index, t=t, u=agent.applied_input(),
                                              value_function=value, sent_s=now)))
-        self._publish_stats(t, value, times, len(wire.encode(message)))
+        self._publish_stats(t, value, times, len(data))
 
-    def _publish_plan(self, t: int, p: int, payload: bytes, republish: bool) -> Plan:
-        message = Plan(agent=self.index, t=t, p=p, codec=self.codec.name, payload=payload,
-                       republish=republish, sent_s=time.time())
-        data = wire.encode(message)
+    def _publish_plan(self, t: int, p: int, payload: bytes, republish: bool) -> bytes:
+        """Publishes the own plan of iteration (t, p); returns the message's wire bytes."""
+        data = wire.encode_plan(wire.PlanFields(self.index, t, p, self.codec.name, payload, republish, time.time()))
         self.plan_pubs[self.run.mode if self.run else "sync"].put(data)
         self.sent += 1
         self.metric.plans_sent.inc()
@@ -386,7 +558,7 @@ class AgentNode(Node):
         if republish:
             self.republished += 1
             self.metric.plans_republished.inc()
-        return message
+        return data
 
     def _live_peers(self) -> list[int]:
         return [j for j in self.inbox.peers() if j in self.alive]
@@ -398,20 +570,20 @@ class AgentNode(Node):
         """Until every live peer's plan of (t, p) is here, or sync_timeout_s."""
         deadline = time.monotonic() + self.config.sync_timeout_s
         while not self.wait(min(deadline, time.monotonic() + 0.2),
-                            lambda: self._over() or not self.inbox.missing(t, p, self._live_peers())):
+                            lambda: self._over() or not self._missing(t, p, self._live_peers())):
             if time.monotonic() >= deadline:  # (else: woke to look at the stop flag set by SIGTERM)
                 self.log.warning("step %d iteration %d: no plan from %s after %.1f s", t, p,
                                  self.inbox.missing(t, p, self._live_peers()), self.config.sync_timeout_s)
                 return
 
-    def _wait_realtime(self, t: int, p: int, deadline: float, budget_s: float, message: Plan) -> None:
+    def _wait_realtime(self, t: int, p: int, deadline: float, budget_s: float, payload: bytes) -> None:
         """Until every peer's plan of (t, p) is here or the deadline; at half the budget, if one is missing,
         the own plan is republished once."""
         def done() -> bool:
-            return self._over() or not self.inbox.missing(t, p)
+            return self._over() or not self._missing(t, p)
 
         if not self.wait(deadline - budget_s / 2, done) and time.monotonic() < deadline:
-            self._publish_plan(t, p, message.payload, republish=True)
+            self._publish_plan(t, p, payload, republish=True)
             self.wait(deadline, done)
 
     def _publish_stats(self, t: int, value: float, times: StepTimes, plan_bytes: int) -> None:
@@ -428,7 +600,8 @@ class AgentNode(Node):
                            iteration_s=float(np.mean(times.iteration_s)) if times.iteration_s else 0.0,
                            solve_s=times.solve_s, encode_s=times.encode_s, decode_s=times.decode_s,
                            plan_bytes=plan_bytes, invalid_other=self.invalid_other,
-                           cpu_s=time.process_time() - self.run_cpu_s, sent_s=time.time())
+                           cpu_s=time.process_time() - self.run_cpu_s, codec_version=self.codec_version,
+                           sent_s=time.time())
         self.stats_pub.put(wire.encode(stats))
 
 
@@ -453,6 +626,7 @@ def main(config: AgentConfig) -> int:
 
 def cli(argv: list[str] | None = None) -> int:
     """`dmpc agent ...`: returns the exit code."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # the process's Zenoh runtimes start with its session
     return run_cli(AgentConfig, main, argv, "dmpc agent")
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from dmpc.codec import CodecError, codec_names, make_codec
 from schemas.wire import plan_message_size
+from services.environment import configure_core
 
 
 def median_us(fn, calls: int) -> float:
@@ -94,4 +95,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     raise SystemExit(main())

@@ -1,18 +1,19 @@
-"""Typed settings of the codec trainer (`dmpc train build`) and the codec server (`dmpc codec-server`).
+"""Typed settings of the codec trainer: the offline build (`dmpc train build`) and the live service (`dmpc codec-trainer`).
 
     dmpc train build --help
+    dmpc codec-trainer --help
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.settings import ConnectionSettings
 
 # The paper's six learned codecs (torch modules in models.py). Named here, not imported from there, so
-# that the codec server in the runtime image (no torch) can read its settings.
+# that the runtime image (no torch) can read these settings.
 NAMES = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
 
 # The paper's numbers (section 4), for the manifests' record of what was scaled down.
@@ -93,8 +94,49 @@ class BuildConfig(BaseModel):
                                      trial_epochs=1, patience=2, trials=1, search_seconds=20, train_seconds=30))
 
 
-class ServeConfig(ConnectionSettings):
-    """The codec server: answers `dmpc/<swarm>/codec/<name>` with the bundle of an installed codec."""
+class CodecTrainerConfig(ConnectionSettings):
+    """The live codec trainer: records the swarm's plans, trains a codec on them, publishes its new versions."""
 
-    models: Path | None = Field(None, description="folder of codec bundles (default: the shipped models/)")
-    metrics_port: int = Field(0, ge=0, le=65535, description="Prometheus HTTP port (0: none)")
+    codec: str = Field("shred", description=f"the learned codec to train ({', '.join(NAMES)})")
+    data: Path = Field(Path("build/codec-trainer"), description="dataset folder: size-capped shards of recorded plans "
+                       "(shard-*.npz + shard-*.jsonl provenance), bundles/ and parent/")
+    max_sequences: int = Field(50_000, ge=1, description="recorded plans held in memory (ring buffer: the oldest go)")
+    max_data_bytes: int = Field(256 * 1024 * 1024, ge=1, description="disk cap of the shards (the oldest are dropped)")
+    shard_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="a shard is written once its plans and index "
+                             "reach this size")
+    train_every: int = Field(0, ge=0, description="train after this many run stop messages (0: only on a train "
+                             "request on `train`)")
+    min_sequences: int = Field(256, ge=10, description="train only with at least this many plans of the codec's "
+                               "horizons")
+    epochs: int = Field(20, ge=1, description="training epochs at most")
+    train_seconds: float = Field(300.0, gt=0, description="training time box (checked after every epoch)")
+    patience: int = Field(5, ge=1, description="early stopping: epochs without a better validation loss")
+    batch: int = Field(256, ge=1, description="sequences per gradient step")
+    lr: float = Field(1e-3, gt=0, le=1.0, description="Adam learning rate")
+    seed: int = Field(0, ge=0, description="seed of the 90/10 split and the initial weights")
+    torch_threads: int = Field(1, ge=1, le=64, description="torch threads while training")
+    models: Path | None = Field(None, description="local codec bundles, the parent when the codec server does not "
+                                "answer (default: the shipped models/)")
+    codec_query_timeout_s: float = Field(2.0, ge=0, description="how long to wait for the codec server's bundle (0: "
+                                         "use --models only)")
+    codec_signing_key: Path | None = Field(None, description="the swarm's codec-signing.key (dmpc secure init): sign "
+                                           "every published manifest (manifest.sig)")
+    keep_bundles: int = Field(3, ge=1, description="published bundles kept under <data>/bundles")
+    max_loss_ratio: float = Field(0.0, ge=0, description="do not publish a version whose validation loss exceeds this "
+                                  "multiple of its parent's on the same plans (0: no such check)")
+
+    @field_validator("codec_signing_key", mode="before")
+    @classmethod
+    def _no_key(cls, value):
+        return None if value == "" else value  # DMPC_CODEC_SIGNING_KEY="": unsigned
+
+    @model_validator(mode="after")
+    def _check(self) -> CodecTrainerConfig:
+        if self.codec not in NAMES:
+            raise ValueError(f"codec must be one of the learned codecs {', '.join(NAMES)}, got {self.codec!r}")
+        if self.max_data_bytes < 2 * self.shard_bytes:
+            raise ValueError(f"max_data_bytes ({self.max_data_bytes}) must hold two shards of shard_bytes "
+                             f"({self.shard_bytes})")
+        if self.codec_signing_key is not None and not self.codec_signing_key.is_file():
+            raise ValueError(f"codec_signing_key {self.codec_signing_key}: no such file")
+        return self

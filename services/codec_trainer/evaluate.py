@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.environment import configure_core
+
 RESULTS = Path("build/codec_eval/results.jsonl")
 
 
@@ -188,4 +190,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     raise SystemExit(main())

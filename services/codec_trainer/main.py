@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from services.codec_trainer.config import PAPER, BuildConfig, RecordConfig, TrainConfig
+from services.environment import configure_core
 
 
 class _UsageError(Exception):
@@ -74,7 +75,7 @@ def build(config: BuildConfig) -> dict:
     # The slow LSTM-decoded codecs first, so the two workers finish together.
     todo.sort(key=lambda j: j[0] in ("shred", "ae"))
     if todo:
-        with multiprocessing.get_context("spawn").Pool(min(config.train.workers, len(todo))) as pool:
+        with multiprocessing.get_context("spawn").Pool(min(config.train.workers, len(todo)), initializer=configure_core) as pool:
             for rec in pool.imap_unordered(_train_one, todo):
                 print(f"train: {rec['arch']['name']} finished ({rec['validation_loss']:.3e})", file=sys.stderr, flush=True)
     manifests = export_all(config, plans, fp, box_upper)
@@ -206,16 +207,25 @@ def codecs_cli(argv: list[str]) -> int:
     p = _Parser(prog="dmpc codecs", description="list installed codecs")
     p.add_argument("--json", action="store_true")
     p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
+    p.add_argument("--versions", default=None, help="folder of uploaded versions, as the codec server's --versions")
     try:
         args = p.parse_args(argv)
     except _UsageError as err:
         print(str(err), file=sys.stderr)
         return 2
     from dmpc.codec import CodecError, codec_names, make_codec
+    from dmpc.onnx_codec import default_models_dir
+    from schemas.codec import BundleError
+    from services.codec_server.store import CodecStore
 
+    try:
+        store = CodecStore(args.models or default_models_dir(), args.versions)
+    except (BundleError, ValueError, OSError) as err:
+        print(f"dmpc codecs: {err}", file=sys.stderr)
+        return 2
     rows = []
     for name in codec_names():
-        row: dict = {"name": name}
+        row: dict = {"name": name, "versions": store.versions(name) or [1], "latest": store.latest(name) or 1}
         try:
             codec = make_codec(name, models_dir=Path(args.models) if args.models else None)
             ok = [k for k in range(1, 129) if codec.supports(k)]
@@ -235,21 +245,14 @@ def codecs_cli(argv: list[str]) -> int:
             if r["status"] == "ok":
                 lo, hi = r["horizons"]
                 val = f" val MSE {r['validation_loss']:.2e}" if r.get("validation_loss") is not None else ""
+                versions = ",".join(map(str, r["versions"]))
                 print(f"{r['name']:10s} latent {r['latent_size_h20']:3d} x {r['latent_dtype']} = {r['wire_bytes_h20']:4d} B"
-                      f" at H=20, H {lo}..{hi}{val}")
+                      f" at H=20, H {lo}..{hi}{val}, versions {versions}")
             else:
                 print(f"{r['name']:10s} unavailable: {r['error']}")
     return 0
 
 
-def serve_cli(argv: list[str]) -> int:
-    """Returns the exit code of `dmpc codec-server`: serves bundles until interrupted."""
-    from services.codec_trainer.config import ServeConfig
-    from services.codec_trainer.serve import main
-    from services.settings import run_cli
-
-    return run_cli(ServeConfig, main, argv, "dmpc codec-server")
-
-
 if __name__ == "__main__":
+    configure_core()
     raise SystemExit(train_cli(sys.argv[1:]))

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from services.codec_trainer.config import RecordConfig
+from services.environment import configure_core
 
 
 def record_scenario(task: tuple[int, int, float, int]) -> tuple[int, int, np.ndarray]:
@@ -108,4 +109,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     raise SystemExit(main())

@@ -5,12 +5,12 @@
 
 Subscribes to `run`, `stats/*` and the liveliness tokens `alive/**`. Each run's record goes to
 <out>/<run_id>/ (or <out>/ with --flat): see services/metrics/record.py. Malformed messages are
-counted (`dmpc_swarm_invalid_messages_total`) and dropped.
+counted (`dmpc_swarm_invalid_messages_total`) and dropped. Zenoh callbacks only queue the samples
+(services.node); decoding, validation and the records happen on the main thread, in `serve`.
 """
 
 from __future__ import annotations
 
-import queue
 import signal
 import sys
 import threading
@@ -23,13 +23,15 @@ from schemas import keys, wire
 from schemas.messages import AgentStats, RunControl, StepRecord
 from services.metrics.config import MetricsConfig
 from services.metrics.record import RunRecord
+from services.node import MAX_QUEUED, Event, Node, Presence, Received
 from services.settings import log_dropped, run_cli, service_session
 
 STATS_GRACE_S = 1.0  # after the stop message, wait this long for the agents' last statistics
+STOP_POLL_S = 0.1  # serve looks at the stop flag and the grace periods at least this often
 
 # Every metric has the labels `swarm` and `codec` (the current run's; "none" before the first run), so that two
 # swarms on one Prometheus never sum together and a dashboard can select a codec.
-IDS = ["swarm", "codec"]
+IDS = ["swarm", "codec", "codec_version"]
 SWARM_INFO_RECEIVED = Gauge("dmpc_swarm_info_received_ratio", "Plans used in time / plans expected, all agents", IDS)
 SWARM_VALUE_FUNCTION = Gauge("dmpc_swarm_value_function", "Value function of the last step (agent 0's)", IDS)
 SWARM_TIME_STEP = Gauge("dmpc_swarm_time_step", "Last time step t the simulator applied", IDS)
@@ -41,12 +43,12 @@ SWARM_AGENT_UP = Gauge("dmpc_swarm_agent_up", "1 while the agent's liveliness to
 GAUGES = (SWARM_INFO_RECEIVED, SWARM_VALUE_FUNCTION, SWARM_TIME_STEP, SWARM_AGENTS_ALIVE, SWARM_AGENT_UP)
 
 
-class MetricsNode:
+class MetricsNode(Node):
     """Collects one swarm's statistics from a Zenoh session; `serve()` records runs until stopped."""
 
-    def __init__(self, config: MetricsConfig, session: zenoh.Session, log):
-        self.config, self.session, self.log = config, session, log
-        self.events: queue.SimpleQueue = queue.SimpleQueue()
+    def __init__(self, config: MetricsConfig, session: zenoh.Session, log, max_queued: int = MAX_QUEUED):
+        super().__init__(session, max_queued)
+        self.config, self.log = config, log
         self.stopping = threading.Event()
         self.alive: set[str] = set()
         self.record: RunRecord | None = None
@@ -58,98 +60,118 @@ class MetricsNode:
         # key only, so its last step record can arrive after the next run's start.
         self.closing: tuple[RunRecord, RunControl, float] | None = None
         self.done = 0  # runs recorded
-        self.ids = (config.swarm, "none")  # IDS: the codec becomes the current run's
+        self.ids = (config.swarm, "none", "1")  # IDS: the current run's codec, and the newest version its agents use
         self.known: set[str] = set()  # agent ids of the last run and every agent ever alive
         SWARM_AGENTS_ALIVE.labels(*self.ids).set(0)
         swarm = config.swarm
-        self.subs = [
-            session.declare_subscriber(keys.run_key(swarm), self._on_run),
-            session.declare_subscriber(keys.stats_key(swarm), self._on_stats),
-            session.liveliness().declare_subscriber(keys.alive_key(swarm, "agent"), self._on_alive, history=True),
-        ]
+        self.subscribe("run", keys.run_key(swarm))
+        self.subscribe("stats", keys.stats_key(swarm))  # the agents' AgentStats and the simulator's StepRecord
+        self.watch_alive(keys.alive_key(swarm, "agent"))
 
-    def _on_run(self, sample: zenoh.Sample) -> None:
-        try:
-            self.events.put(("run", wire.decode(sample.payload.to_bytes(), RunControl)))
-        except wire.WireError as err:
-            SWARM_INVALID.labels(*self.ids, "run").inc()
-            log_dropped(self.log, "run", err)
+    # --- events, on the main thread (services.node.Node.wait) ---
+    def overflow(self, topic: str) -> None:
+        SWARM_INVALID.labels(*self.ids, "overflow").inc()
 
-    def _on_stats(self, sample: zenoh.Sample) -> None:
-        who = keys.last_segment(str(sample.key_expr))
-        try:
-            if who == "simulator":
-                self.events.put(("step", wire.decode(sample.payload.to_bytes(), StepRecord)))
-                return
-            msg = wire.decode(sample.payload.to_bytes(), AgentStats)
-            if str(msg.agent) != who:
-                raise wire.WireError(f"agent id {msg.agent} does not match key {sample.key_expr}")
-            self.events.put(("stats", msg))
-        except wire.WireError as err:
-            SWARM_INVALID.labels(*self.ids, "stats").inc()
-            log_dropped(self.log, "stats", err)
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        ident = keys.last_segment(str(sample.key_expr))
-        self.events.put(("alive", ident, sample.kind == zenoh.SampleKind.PUT))
-
-    def _handle(self, event: tuple) -> None:
-        """Handles one event (a stop message starts the grace period for the last statistics)."""
-        kind, rec = event[0], self.record
-        if kind == "alive":
-            _, ident, up = event
-            if up:
-                self.alive.add(ident)
-                if rec:
-                    rec.event("agent_alive", agent=int(ident) if ident.isdigit() else ident, t=self.last_t)
-            elif ident in self.alive:
-                self.alive.discard(ident)
-                if rec and not self.run_over:  # agents leave after the stop message: that is no loss
-                    rec.event("agent_lost", agent=int(ident) if ident.isdigit() else ident, t=self.last_t)
-                    self.log.warning("agent %s lost at step %d", ident, self.last_t)
-            self._agents_up()
-        elif kind == "run":
-            msg: RunControl = event[1]
-            if msg.command == "start" and (rec is None or rec.start.run_id != msg.run_id):
-                if rec and self.stop_msg is not None:  # the previous run ended: keep it for its late statistics
-                    self._close_previous()
-                    self.closing = (rec, self.stop_msg, self.stop_at)
-                    self.record, self.stop_msg, self.stop_at = None, None, None
-                elif rec:  # the next run begins without a stop message for this one: it ends now
-                    self._close_run()
-                if self.config.runs and self.done + (self.closing is not None) >= self.config.runs:
+    def handle(self, event: Event) -> None:
+        match event:
+            case Presence(role="agent"):
+                self._on_presence(event.ident, event.alive)
+            case Received(topic="run" | "stats"):
+                try:
+                    msg = self._decode(event)
+                except wire.WireError as err:
+                    SWARM_INVALID.labels(*self.ids, event.topic).inc()
+                    log_dropped(self.log, event.topic, err)
                     return
-                self.known |= {str(i) for i in range(len(msg.scenario.formation))}
-                self._relabel(msg.codec)
-                self._agents_up()
-                folder = self.config.out if self.config.flat else self.config.out / msg.run_id
-                self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
-                self.log.info("recording run %s into %s", msg.run_id, folder)
-            elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id:
-                self.run_over = True
-                self.stop_msg, self.stop_at = msg, time.monotonic() + STATS_GRACE_S
-        elif kind == "step" and rec and event[1].run_id == rec.start.run_id:
-            step: StepRecord = event[1]
+                self.receive(msg)
+
+    @staticmethod
+    def _decode(event: Received) -> RunControl | StepRecord | AgentStats:
+        """Returns the message of a `run` or `stats/<who>` sample; raises WireError if it is malformed."""
+        if event.topic == "run":
+            return wire.decode(event.payload, RunControl)
+        who = keys.last_segment(event.key)
+        if who == "simulator":
+            return wire.decode(event.payload, StepRecord)
+        msg = wire.decode(event.payload, AgentStats)
+        if str(msg.agent) != who:
+            raise wire.WireError(f"agent id {msg.agent} does not match key {event.key}")
+        return msg
+
+    def receive(self, msg: RunControl | StepRecord | AgentStats) -> None:
+        """Takes one valid message into the records (a stop message starts the grace period for the last statistics)."""
+        match msg:
+            case RunControl():
+                self._on_run(msg)
+            case StepRecord():
+                self._on_step(msg)
+            case AgentStats():
+                self._on_agent_stats(msg)
+
+    def _on_presence(self, ident: str, up: bool) -> None:
+        rec = self.record
+        if up:
+            self.alive.add(ident)
+            if rec:
+                rec.event("agent_alive", agent=int(ident) if ident.isdigit() else ident, t=self.last_t)
+        elif ident in self.alive:
+            self.alive.discard(ident)
+            if rec and not self.run_over:  # agents leave after the stop message: that is no loss
+                rec.event("agent_lost", agent=int(ident) if ident.isdigit() else ident, t=self.last_t)
+                self.log.warning("agent %s lost at step %d", ident, self.last_t)
+        self._agents_up()
+
+    def _on_run(self, msg: RunControl) -> None:
+        rec = self.record
+        if msg.command == "start" and (rec is None or rec.start.run_id != msg.run_id):
+            if rec and self.stop_msg is not None:  # the previous run ended: keep it for its late statistics
+                self._close_previous()
+                self.closing = (rec, self.stop_msg, self.stop_at)
+                self.record, self.stop_msg, self.stop_at = None, None, None
+            elif rec:  # the next run begins without a stop message for this one: it ends now
+                self._close_run()
+            if self.config.runs and self.done + (self.closing is not None) >= self.config.runs:
+                return
+            self.known |= {str(i) for i in range(len(msg.scenario.formation))}
+            self._relabel(msg.codec, "1")
+            self._agents_up()
+            folder = self.config.out if self.config.flat else self.config.out / msg.run_id
+            self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
+            self.log.info("recording run %s into %s", msg.run_id, folder)
+        elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id:
+            self.run_over = True
+            self.stop_msg, self.stop_at = msg, time.monotonic() + STATS_GRACE_S
+
+    def _on_step(self, step: StepRecord) -> None:
+        rec = self.record
+        if rec and step.run_id == rec.start.run_id:
             rec.step(step)
             self.last_t = step.t
             SWARM_TIME_STEP.labels(*self.ids).set(step.t)
             SWARM_VALUE_FUNCTION.labels(*self.ids).set(rec.value_of(step))
-        elif kind == "step" and self.closing and event[1].run_id == self.closing[0].start.run_id:
-            self.closing[0].step(event[1])
-        elif kind == "stats" and rec:
-            rec.agent_stats(event[1])
+        elif self.closing and step.run_id == self.closing[0].start.run_id:
+            self.closing[0].step(step)
+
+    def _on_agent_stats(self, stats: AgentStats) -> None:
+        rec = self.record
+        if rec:
+            rec.agent_stats(stats)
+            version = str(max(s.codec_version for s in rec.latest.values()))
+            if version != self.ids[2]:
+                self._relabel(self.ids[1], version)
+                self._agents_up()
             expected = sum(s.expected for s in rec.latest.values())
             in_time = sum(s.in_time for s in rec.latest.values())
             SWARM_INFO_RECEIVED.labels(*self.ids).set(in_time / expected if expected else 1.0)
 
-    def _relabel(self, codec: str) -> None:
-        """Returns nothing; moves the swarm's gauges to the series of `codec` (the old codec's series go; the caller
+    def _relabel(self, codec: str, version: str) -> None:
+        """Returns nothing; moves the swarm's gauges to the series of codec@version (the old series go; the caller
         sets the agents' series again)."""
-        if codec == self.ids[1]:
+        if (codec, version) == self.ids[1:]:
             return
         for gauge in GAUGES:
             gauge.clear()
-        self.ids = (self.config.swarm, codec)
+        self.ids = (self.config.swarm, codec, version)
 
     def _agents_up(self) -> None:
         """Returns nothing; sets the alive count and one up/down series per known agent."""
@@ -182,19 +204,28 @@ class MetricsNode:
     def serve(self) -> int:
         """Records runs until `runs` are done or the process is stopped; returns the exit code."""
         while not self.stopping.is_set():
-            try:
-                self._handle(self.events.get(timeout=0.1))
-            except queue.Empty:
-                pass
+            self.wait(self._next_deadline(), self._runs_done)
             now = time.monotonic()
             if self.closing and now >= self.closing[2]:
                 self._close_previous()
             if self.stop_at is not None and now >= self.stop_at and self.record:
                 self._close_run()
-            if self.config.runs and self.done >= self.config.runs:
+            if self._runs_done():
                 return 0
         self.close_all()
         return 0
+
+    def _next_deadline(self) -> float:
+        """Returns the monotonic time serve must look up by: the first grace period's end, or STOP_POLL_S from now."""
+        ends = [time.monotonic() + STOP_POLL_S]
+        if self.closing:
+            ends.append(self.closing[2])
+        if self.stop_at is not None:
+            ends.append(self.stop_at)
+        return min(ends)
+
+    def _runs_done(self) -> bool:
+        return bool(self.config.runs) and self.done >= self.config.runs
 
     def close_all(self) -> None:
         """Writes the summaries of the runs still open (stopped in the middle of a run: keep what we have)."""

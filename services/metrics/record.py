@@ -129,5 +129,6 @@ class RunRecord:
             "stale_per_agent": [self.latest[i].stale if i in self.latest else 0 for i in range(n)],
             "invalid_per_agent": [int(x) for x in outcomes.invalid],
             "invalid_other_per_agent": [self.latest[i].invalid_other if i in self.latest else 0 for i in range(n)],
+            "codec_version_per_agent": [self.latest[i].codec_version if i in self.latest else None for i in range(n)],
             "events": self.events,
         })

@@ -10,16 +10,18 @@ applies them to the plant and publishes the step record on `stats/simulator`. Ti
   every `RESEND_S` while waiting, `sync_timeout_s` at most).
 - realtime: a tick every dt on the wall clock; an agent whose input missed the tick keeps its
   previous input (zero before the first), an agent that vanished gets zero.
+Zenoh callbacks only queue the samples (services.node); inputs are decoded and checked on the main
+thread, and a malformed one is counted (`invalid_inputs`) and dropped.
 """
 
 from __future__ import annotations
 
 import math
-import queue
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -29,24 +31,29 @@ from dmpc.plant import make_plant
 from dmpc.scenarios import test_scenario
 from schemas import keys, wire
 from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
+from services.node import MAX_QUEUED, Event, Node, Presence, Received
 from services.settings import log_dropped, run_cli, service_session
 from services.simulator.config import SimulatorConfig
 
 RESEND_S = 2.0
 SETTLE_S = 0.3  # between the run message and the first state, so every agent has set up the run
+STOP_POLL_S = 0.2  # a wait looks at the stop flag this often (SIGTERM does not end a blocked queue get)
 
 
-class SimulatorNode:
+class SimulatorNode(Node):
     """The plant of one swarm on a Zenoh session; `play()` runs one scenario."""
 
-    def __init__(self, config: SimulatorConfig, session: zenoh.Session, log):
-        self.config, self.session, self.log = config, session, log
-        self.events: queue.SimpleQueue = queue.SimpleQueue()
+    def __init__(self, config: SimulatorConfig, session: zenoh.Session, log, max_queued: int = MAX_QUEUED):
+        super().__init__(session, max_queued)
+        self.config, self.log = config, log
         self.stopping = threading.Event()
         self.alive: dict[str, set[int]] = {"agent": set(), "metrics": set()}
         self.lost: list[tuple[int, int]] = []  # (agent, step) of agents that vanished during a run
         self.t = -1
+        self.inputs: dict[int, Input] = {}  # agent -> its input of step t
         self.invalid_inputs = 0
+        self.overflowed = 0  # inputs dropped at the door (a flood); counted on Zenoh threads
+        self._overflow_lock = threading.Lock()
         swarm = config.swarm
         self.state_pub = session.declare_publisher(keys.state_key(swarm), express=True,
                                                    congestion_control=zenoh.CongestionControl.BLOCK)
@@ -55,70 +62,68 @@ class SimulatorNode:
                                                   congestion_control=zenoh.CongestionControl.BLOCK)
         self.current: RunControl | None = None  # answered on `run` as a queryable (late joiners)
         self.queryable = session.declare_queryable(keys.run_key(swarm), self._on_query)
-        self.subs = [
-            session.declare_subscriber(keys.input_key(swarm), self._on_input),
-            session.liveliness().declare_subscriber(keys.alive_key(swarm), self._on_alive, history=True),
-        ]
+        self.subscribe("input", keys.input_key(swarm))
+        self.watch_alive(keys.alive_key(swarm))
 
-    def _on_query(self, query: zenoh.Query) -> None:
+    def _on_query(self, query: zenoh.Query) -> None:  # on a Zenoh thread: reads one reference, no state changes
         current = self.current
         if current is not None:
             query.reply(keys.run_key(self.config.swarm), wire.encode(current))
 
-    def _on_input(self, sample: zenoh.Sample) -> None:
+    # --- events, on the main thread (services.node.Node.wait) ---
+    def overflow(self, topic: str) -> None:
+        with self._overflow_lock:
+            self.overflowed += 1
+
+    def handle(self, event: Event) -> None:
+        match event:
+            case Received(topic="input"):
+                self._on_input(event)
+            case Presence(role=role, ident=ident) if role in self.alive and ident.isdigit():
+                self._on_presence(role, int(ident), event.alive)
+
+    def _on_input(self, event: Received) -> None:
         try:
-            msg = wire.decode(sample.payload.to_bytes(), Input)
-            if msg.agent != keys.agent_of(str(sample.key_expr)) or msg.agent >= self.config.agents:
-                raise wire.WireError(f"agent id {msg.agent} does not fit key {sample.key_expr}")
+            msg = wire.decode(event.payload, Input)
+            if msg.agent != keys.agent_of(event.key) or msg.agent >= self.config.agents:
+                raise wire.WireError(f"agent id {msg.agent} does not fit key {event.key}")
         except wire.WireError as err:
-            self.events.put(("bad", err))
+            self.invalid_inputs += 1
+            log_dropped(self.log, "input", err)
             return
-        self.events.put(("input", msg))
+        if msg.t == self.t:  # else late for its step (realtime) or of no step at all
+            self.inputs[msg.agent] = msg
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        role_id = keys.alive_of(str(sample.key_expr))
-        if role_id and role_id[0] in self.alive and role_id[1].isdigit():
-            self.events.put(("alive", role_id[0], int(role_id[1]), sample.kind == zenoh.SampleKind.PUT))
+    def _on_presence(self, role: str, ident: int, alive: bool) -> None:
+        if alive:
+            self.alive[role].add(ident)
+        elif ident in self.alive[role]:
+            self.alive[role].discard(ident)
+            if role == "agent" and self.t >= 0:
+                self.lost.append((ident, self.t))
+                self.log.warning("agent %d vanished at step %d", ident, self.t)
 
-    def _next(self, until: float) -> tuple | None:
-        """Returns the next input event before monotonic time `until`, handling presence on the way."""
-        while not self.stopping.is_set():
-            timeout = until - time.monotonic()
-            if timeout <= 0:
-                return None
-            try:
-                event = self.events.get(timeout=min(timeout, 0.2))
-            except queue.Empty:
-                continue
-            if event[0] == "alive":
-                _, role, ident, up = event
-                if up:
-                    self.alive[role].add(ident)
-                elif ident in self.alive[role]:
-                    self.alive[role].discard(ident)
-                    if role == "agent" and self.t >= 0:
-                        self.lost.append((ident, self.t))
-                        self.log.warning("agent %d vanished at step %d", ident, self.t)
-                return event
-            if event[0] == "bad":
-                self.invalid_inputs += 1
-                log_dropped(self.log, "input", event[1])
-                continue
-            return event
-        return None
+    def _wait(self, until: float, done: Callable[[], bool]) -> bool:
+        """Returns done(), after handling events until it holds, the monotonic time `until` passes or we stop."""
+        while not self.stopping.is_set() and not self.wait(min(until, time.monotonic() + STOP_POLL_S), done):
+            if time.monotonic() >= until:
+                break
+        return done()
+
+    def _ready(self) -> bool:
+        cfg = self.config
+        agents_ok = len(self.alive["agent"] & set(range(cfg.agents))) == cfg.agents
+        return agents_ok and (not cfg.wait_for_metrics or bool(self.alive["metrics"]))
 
     def _wait_ready(self) -> bool:
-        cfg = self.config
-        deadline = time.monotonic() + cfg.start_timeout_s
-        while not self.stopping.is_set():
-            agents_ok = len(self.alive["agent"] & set(range(cfg.agents))) == cfg.agents
-            if agents_ok and (not cfg.wait_for_metrics or self.alive["metrics"]):
-                return True
-            if time.monotonic() >= deadline:
-                self.log.warning("starting with agents %s alive of %d", sorted(self.alive["agent"]), cfg.agents)
-                return bool(self.alive["agent"])
-            self._next(min(deadline, time.monotonic() + 0.2))
-        return False
+        """Returns whether to start: every agent (and metrics, if asked) alive, or some agent at start_timeout_s."""
+        ready = self._wait(time.monotonic() + self.config.start_timeout_s, self._ready)
+        if self.stopping.is_set():
+            return False
+        if ready:
+            return True
+        self.log.warning("starting with agents %s alive of %d", sorted(self.alive["agent"]), self.config.agents)
+        return bool(self.alive["agent"])
 
     def play(self, run_id: str) -> RunControl | None:
         """Runs one scenario; returns the stop message published at its end (None if never started)."""
@@ -127,7 +132,7 @@ class SimulatorNode:
             return None
         scenario = test_scenario(cfg.agents, cfg.seed)
         steps = math.ceil(round(cfg.duration_s / DT_S, 9))
-        start = RunControl(run_id=run_id, command="start", mode=cfg.timing,
+        start = RunControl(run_id=run_id, command="start", mode=cfg.timing, plant=cfg.plant,
                            scenario=ScenarioModel(initial=scenario.initial, goal=scenario.goal,
                                                   formation=scenario.formation),
                            horizon=cfg.horizon, iterations=cfg.iterations, steps=steps, codec=cfg.codec,
@@ -145,14 +150,14 @@ class SimulatorNode:
             if self.stopping.is_set():
                 reason = "interrupted"
                 break
-            self.t = t
+            self.t, self.inputs = t, {}
             poses = plant.poses.copy()
             state = State(run_id=run_id, t=t, time_s=t * DT_S, poses=poses, sent_s=time.time())
             self.state_pub.put(wire.encode(state))
             if cfg.timing == "sync":
                 got = self._collect_sync(t, state)
             else:
-                got = self._collect_until(t, epoch + (t + 1) * DT_S)
+                got = self._collect_until(epoch + (t + 1) * DT_S)
             inputs, values = last_inputs.copy(), np.zeros(cfg.agents)
             if cfg.timing == "sync":
                 inputs[:] = 0.0
@@ -179,33 +184,23 @@ class SimulatorNode:
         return stop
 
     def _collect_sync(self, t: int, state: State) -> dict[int, Input]:
-        got: dict[int, Input] = {}
+        """Returns the inputs of step t once every live agent's is there, or after sync_timeout_s."""
         deadline = time.monotonic() + self.config.sync_timeout_s
-        resend = time.monotonic() + RESEND_S
-        while not self.stopping.is_set():
-            if all(i in got for i in self.alive["agent"]):
-                return got
-            now = time.monotonic()
-            if now >= deadline:
+        while not self._wait(min(deadline, time.monotonic() + RESEND_S),
+                             lambda: all(i in self.inputs for i in self.alive["agent"])):
+            if self.stopping.is_set():
+                break
+            if time.monotonic() >= deadline:
                 self.log.warning("step %d: no input from %s after %.1f s", t,
-                                 sorted(set(self.alive["agent"]) - set(got)), self.config.sync_timeout_s)
-                return got
-            if now >= resend:  # an agent that missed the state (or joined late) gets it again
-                self.state_pub.put(wire.encode(state))
-                resend = now + RESEND_S
-            event = self._next(min(deadline, resend))
-            if event and event[0] == "input" and event[1].t == t:
-                got[event[1].agent] = event[1]
-        return got
+                                 sorted(set(self.alive["agent"]) - set(self.inputs)), self.config.sync_timeout_s)
+                break
+            self.state_pub.put(wire.encode(state))  # an agent that missed the state (or joined late) gets it again
+        return self.inputs
 
-    def _collect_until(self, t: int, tick: float) -> dict[int, Input]:
-        got: dict[int, Input] = {}
-        while True:
-            event = self._next(tick)
-            if event is None:
-                return got
-            if event[0] == "input" and event[1].t == t:
-                got[event[1].agent] = event[1]
+    def _collect_until(self, tick: float) -> dict[int, Input]:
+        """Returns the inputs of the step that came before the monotonic time `tick`."""
+        self._wait(tick, lambda: False)
+        return self.inputs
 
 
 def main(config: SimulatorConfig) -> int:
@@ -224,8 +219,8 @@ def main(config: SimulatorConfig) -> int:
                 if stop is None:
                     log.error("no agent alive after %.0f s; giving up", config.start_timeout_s)
                     return 1
-                log.info("run %s %s after %d steps; lost agents %s; malformed inputs dropped: %d", run_id,
-                         stop.reason, stop.steps_done, stop.lost, node.invalid_inputs)
+                log.info("run %s %s after %d steps; lost agents %s; malformed inputs dropped: %d, flooded: %d",
+                         run_id, stop.reason, stop.steps_done, stop.lost, node.invalid_inputs, node.overflowed)
                 count += 1
             time.sleep(0.2)  # let the stop message leave before the session closes
         except KeyboardInterrupt:

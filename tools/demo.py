@@ -1,7 +1,7 @@
 """`make demo`: a 4-robot formation, run as a local swarm of processes, with its plots.
 
-    python -m services.demo             # realtime swarm, SHRED codec if shipped, else `none`
-    python -m services.demo --in-process
+    python -m tools.demo             # realtime swarm, SHRED codec if shipped, else `none`
+    python -m tools.demo --in-process
 
 The swarm (router, simulator, 4 agents, metrics) runs on loopback; no Docker, no servers to
 install. `--in-process` runs the same agents with `dmpc simulate` instead.
@@ -16,6 +16,7 @@ from pathlib import Path
 
 from dmpc.codec import CodecError, make_codec
 from services.cli import main as dmpc
+from services.environment import configure_core
 
 
 def default_codec() -> str:
@@ -57,4 +58,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

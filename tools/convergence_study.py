@@ -1,6 +1,6 @@
 """Convergence of the distributed iteration: final value function per solver variant and N.
 
-    python -m services.convergence_study --agents 2 3 4 --seeds 20 --variants bold safeguarded plain
+    python -m tools.convergence_study --agents 2 3 4 --seeds 20 --variants bold safeguarded plain
 
 Prints a Markdown table (count of scenarios below 1e-10, median, max final value function) per
 (variant, N): the data behind the step rule documented in docs/CONVERGENCE.md. A variant is
@@ -18,6 +18,7 @@ import numpy as np
 from dmpc.agent import SolverConfig
 from dmpc.closed_loop import simulate
 from dmpc.scenarios import test_scenario
+from services.environment import configure_core
 
 T_END_S = {2: 200.0, 3: 200.0, 4: 200.0, 5: 300.0, 6: 450.0}  # the paper's durations
 
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
             for v in args.variants for n in args.agents for s in range(args.seeds)]
     finals: dict[tuple[str, int], list[float]] = {}
     weights: dict[tuple[str, int], dict[str, int]] = {}
-    with mp.get_context("spawn").Pool(args.workers) as pool:
+    with mp.get_context("spawn").Pool(args.workers, initializer=configure_core) as pool:
         for k, (variant, agents, seed, final, counts) in enumerate(pool.imap_unordered(_run, jobs)):
             finals.setdefault((variant, agents), []).append(final)
             total = weights.setdefault((variant, agents), {})
@@ -67,4 +68,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

@@ -1,6 +1,6 @@
 """Benchmark of the secured bus against the plain one, measured in one run (BENCHMARKS.md "Security").
 
-    nice .venv/bin/python -m services.bench_security --messages 500 --duration-s 15
+    nice .venv/bin/python -m tools.bench.security --messages 500 --duration-s 15
 
 1. Plan latency agent -> router -> agent (bench_swarm.latency_s: encode, wire, router, decode) through a
    plain TCP router and through a router with TLS + client certificates + user/password + the
@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from dmpc.codec import make_codec
-from services.bench_swarm import latency_s
+from services.environment import configure_core
 from services.secure import init
 from services.settings import client_config, load_zenoh_config
 from services.swarm import REPO, Swarm, SwarmOptions, free_port, wait_for_port
+from tools.bench.swarm import latency_s
 
 
 def _router(args: list[str], port: int) -> subprocess.Popen:
@@ -88,7 +89,7 @@ def swarm_rows(creds: Path, duration_s: float, runs: int, work: Path) -> list[st
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.bench_security", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m tools.bench.security", description=__doc__.splitlines()[0])
     p.add_argument("--messages", type=int, default=500, help="plans per codec and bus for the latency (bounded)")
     p.add_argument("--gap-ms", type=float, default=2.0, help="pause between plans")
     p.add_argument("--duration-s", type=float, default=15.0, help="simulated seconds of each swarm run")
@@ -106,4 +107,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

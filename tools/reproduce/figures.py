@@ -1,6 +1,6 @@
 """The reproduce figures' look: one colour per codec in every figure, legends inside their axes, labels apart.
 
-    python -c "from services.figures import codec_style; print(codec_style('shred'))"
+    python -c "from tools.reproduce.figures import codec_style; print(codec_style('shred'))"
 
 `codec_style(name)` is the one place a codec gets its colour: every figure of `dmpc reproduce` draws a
 codec in the same colour. An improved variant of a paper codec (a name with a `-s` suffix, issue 14)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services import reproduce
-from services.reproduce import (
+from tools.reproduce import main as reproduce
+from tools.reproduce.main import (
     CHANNEL,
     HORIZONS,
     PAPER_CHANNEL,
@@ -214,11 +214,11 @@ def _figure(out_root: Path, docs: Path, name: str) -> str:
 def _netns(out_root: Path) -> str:
     table = out_root / "netns" / "netns.md"
     if not table.exists():
-        return ("Not run: `sudo .venv/bin/python -m services.netns_swarm --agents 4 --iterations 27 --codecs none shred "
+        return ("Not run: `sudo .venv/bin/python -m tools.netns_swarm --agents 4 --iterations 27 --codecs none shred "
                 "lstm-fflh --rate 4mbit 3mbit off --duration-s 30 --out results/netns` (root, realtime, about 6 minutes).\n")
     text = table.read_text()
     lead = ("Run separately, as root and in realtime (`all` includes its latest table; docs/NETNS.md has the command and "
-            "earlier repetitions): `sudo .venv/bin/python -m services.netns_swarm --agents 4 --iterations 27 --codecs none "
+            "earlier repetitions): `sudo .venv/bin/python -m tools.netns_swarm --agents 4 --iterations 27 --codecs none "
             "shred lstm-fflh --rate 4mbit 3mbit off --duration-s 30 --out results/netns`. Runs last 30 s (the robots are "
             "still on their way: compare info received, not the value function).\n")
     return lead + (text.split("\n", 1)[1] if text.startswith("# ") else text)
@@ -283,7 +283,7 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
 
 
 def cli(argv: list[str]) -> int:
-    """`dmpc reproduce NAME|all ...`: runs the experiments (services.reproduce.run); `all` also writes docs/RESULTS.md."""
+    """`dmpc reproduce NAME|all ...`: runs the experiments (tools.reproduce.main.run); `all` also writes docs/RESULTS.md."""
     try:
         args = reproduce.parser().parse_args(argv)
     except SystemExit as err:

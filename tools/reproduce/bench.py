@@ -1,9 +1,9 @@
 """Benchmark rows of `dmpc reproduce`: closed loops batched vs one at a time, and the table-h20 projection.
 
-    python -m services.reproduce_bench           # the full rows (about 4 minutes)
-    python -m services.reproduce_bench --quick   # a short look
+    python -m tools.reproduce.bench           # the full rows (about 4 minutes)
+    python -m tools.reproduce.bench --quick   # a short look
 
-`make bench` (services/bench.py) adds these rows to BENCHMARKS.md. Both engines run the same
+`make bench` (tools/bench/main.py) adds these rows to BENCHMARKS.md. Both engines run the same
 scenarios in the same process, interleaved, so the ratio holds on a shared machine; the absolute
 rates move with the load.
 """
@@ -24,7 +24,8 @@ from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.problem import warm_up
 from dmpc.scenarios import test_scenario
-from services.reproduce import (
+from services.environment import configure_core
+from tools.reproduce.main import (
     ROOT,
     T_END_S,
     full_scale_minutes,
@@ -32,7 +33,7 @@ from services.reproduce import (
     read_records,
     wall_seconds_per_scenario,
 )
-from services.results_doc import PAPER_SCALE_COMMAND
+from tools.reproduce.report import PAPER_SCALE_COMMAND
 
 PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
 
@@ -66,7 +67,7 @@ def whole_runs(job: tuple[str, int, int]) -> dict:
     """Returns CPU seconds per scenario of a batched run over the paper's whole T_end, and the part of it spent
     in each native CasADi kernel (job: codec, N, scenarios; run in a worker process)."""
     from dmpc.problem import kernel_instructions, kernel_seconds
-    from services.reproduce import Job, _runtime
+    from tools.reproduce.main import Job, _runtime
 
     codec_name, agents, scenarios = job
     codec, size, solver = _runtime(Job("table-h20", codec_name, agents, 20, 0, T_END_S[agents]))
@@ -97,7 +98,7 @@ def where_the_time_goes(scenarios: int, workers: int, small: list[dict]) -> list
     import multiprocessing as mp
 
     jobs = [(c, n, scenarios) for n in sorted(T_END_S, reverse=True) for c in ("none", "shred")]
-    with mp.get_context("spawn").Pool(workers) as pool:
+    with mp.get_context("spawn").Pool(workers, initializer=configure_core) as pool:
         got = {(r["codec"], r["agents"]): r for r in pool.imap_unordered(whole_runs, jobs)}
     rows = ["", f"Where the time goes: batched runs of {scenarios} scenarios over the paper's whole T_end, `none` and",
             f"`shred`, CPU time per scenario in one process each ({workers} at a time). `native` is the time inside the",
@@ -214,4 +215,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

@@ -1,7 +1,7 @@
 """The deployment, run for real: images built, `docker compose up`, results read from outside the containers.
 
-    make e2e                                  # = python -m services.e2e (root; installs and starts Docker if need be)
-    python -m services.e2e --skip-arm64       # without the emulated Raspberry Pi agent
+    make e2e                                  # = python -m tools.e2e (root; installs and starts Docker if need be)
+    python -m tools.e2e --skip-arm64       # without the emulated Raspberry Pi agent
 
 1. `deploy/images.sh`: the runtime image for amd64 and arm64 (Debian-package bases when no registry
    answers) and the offline Prometheus; their sizes.
@@ -40,6 +40,7 @@ import urllib.request
 from pathlib import Path
 
 from services.dashboard import DASHBOARD, check
+from services.environment import configure_core
 
 REPO = Path(__file__).resolve().parent.parent
 PROJECT = "dmpc-e2e"
@@ -160,7 +161,7 @@ def check_record(lines: list[dict], agents: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.e2e", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m tools.e2e", description=__doc__.splitlines()[0])
     p.add_argument("--skip-build", action="store_true", help="use the images already built")
     p.add_argument("--skip-arm64", action="store_true", help="no emulated arm64 agent (amd64 images only)")
     p.add_argument("--duration-s", type=float, default=30.0, help="simulated time of the realtime run")
@@ -383,4 +384,5 @@ def fleet_phase(secrets_dir: Path) -> dict:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

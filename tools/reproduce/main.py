@@ -23,10 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from services.environment import configure_core
 from services.errors import UsageError
 from services.runs import Progress
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXPERIMENTS = ("table-h20", "table-horizons", "cdf-y", "table-channel")
 T_END_S = {2: 200.0, 3: 200.0, 4: 200.0, 5: 300.0, 6: 450.0}
 HORIZONS = (18, 21, 22, 23, 24, 25, 26, 30)
@@ -241,7 +242,7 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
         if text and not text.endswith("\n"):  # a line cut by a crash: end it, so the next record starts a line
             f.write("\n")
         if workers > 1 and len(parts) > 1:
-            pool = mp.get_context("spawn").Pool(min(workers, len(parts)))
+            pool = mp.get_context("spawn").Pool(min(workers, len(parts)), initializer=configure_core)
             results = pool.imap_unordered(run_batch, parts)
         else:
             pool, results = None, map(run_batch, parts)
@@ -336,7 +337,7 @@ def _pyplot():
 
 def _save(fig, path: Path) -> None:
     """Saves and closes a figure, after logging what figure_defects finds wrong with it."""
-    from services.figures import figure_defects
+    from tools.reproduce.figures import figure_defects
 
     for defect in figure_defects(fig):
         print(f"reproduce: {path.name}: {defect}", file=sys.stderr)
@@ -349,7 +350,7 @@ def channel_figure(rows: list[list]):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    from services.figures import codec_style
+    from tools.reproduce.figures import codec_style
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(max(9, 0.75 * len(rows)), 4.8))
@@ -371,7 +372,7 @@ def cdf_figure(by_codec: dict[tuple[str, int], list[float]]):
     a codec's colour in both panels and a line style per H."""
     from matplotlib.lines import Line2D
 
-    from services.figures import codec_style
+    from tools.reproduce.figures import codec_style
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
@@ -405,7 +406,7 @@ def cdf_figure(by_codec: dict[tuple[str, int], list[float]]):
 def value_figure(name: str, rows: list[list]):
     """Returns the figure of a value-function table: the mean final value per codec over N (table-h20) or over H
     (table-horizons, with the paper's as a thin dashed line of the same colour)."""
-    from services.figures import codec_style
+    from tools.reproduce.figures import codec_style
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.8))
@@ -508,7 +509,7 @@ def parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> dict[str, tuple[list[dict], str]]:
     """Returns {experiment: (records, Markdown)} after running what is missing of the experiments `args` name and
     writing their tables and figures; raises UsageError for a bad name or cap. (`dmpc reproduce` is
-    services.results_doc.cli, which writes docs/RESULTS.md on top of this for `all`.)"""
+    tools.reproduce.report.cli, which writes docs/RESULTS.md on top of this for `all`.)"""
     names = EXPERIMENTS if args.name == "all" else (args.name,)
     if any(n not in EXPERIMENTS for n in names):
         raise UsageError(f"dmpc reproduce: unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)} or all")

@@ -1,7 +1,7 @@
 """Benchmarks: writes BENCHMARKS.md from measurements on this machine.
 
-    python -m services.bench            # all sections, rewrites BENCHMARKS.md
-    python -m services.bench --quick    # fewer repetitions, prints only
+    python -m tools.bench.main            # all sections, rewrites BENCHMARKS.md
+    python -m tools.bench.main --quick    # fewer repetitions, prints only
 
 Sections: one agent iteration (own step plus convex step) per N and H, closed-loop steps per
 second, and the sections of the codec and swarm benchmarks when their scripts are there.
@@ -25,9 +25,10 @@ from dmpc.closed_loop import simulate
 from dmpc.plant import KinematicPlant
 from dmpc.problem import FormationProblem
 from dmpc.scenarios import test_scenario
+from services.environment import configure_core
 
-ROOT = Path(__file__).resolve().parents[1]
-COMMAND = "make bench  (python -m services.bench)"
+ROOT = Path(__file__).resolve().parents[2]
+COMMAND = "make bench  (python -m tools.bench.main)"
 
 
 def agent_iteration_us(agents: int, horizon: int, repeats: int) -> tuple[float, float, float]:
@@ -97,18 +98,18 @@ SCRIPT_SECTIONS = [  # (heading, explanation, command): scripts that print Markd
     ("Swarm: wire bytes and plan latency through the Zenoh router",
      "Two Zenoh sessions in one process (same clock) through a router process on loopback; latency "
      "includes encode and decode.",
-     ["-m", "services.bench_swarm", "--messages", "{messages}"]),
+     ["-m", "tools.bench.swarm", "--messages", "{messages}"]),
     ("Security: the secured bus against the plain one",
      "Plan latency through a plain TCP router and through a router with TLS, client certificates, "
      "passwords and the access-control policy of `dmpc secure init`, alternating; then the realtime swarm "
      "of 4 agents at p_bar = 27 with SHRED on loopback (`dmpc swarm`), plain and secured alternating.",
-     ["-m", "services.bench_security", "--messages", "{messages}", "--duration-s", "15", "--runs", "{runs}"]),
+     ["-m", "tools.bench.security", "--messages", "{messages}", "--duration-s", "15", "--runs", "{runs}"]),
     ("Agent process: CPU per iteration in the swarm against in-process",
      "Process CPU per agent iteration: `dmpc simulate` of the scenario in one process (all N agents, after a "
      "warm-up step) against each swarm agent's own `cpu_s` (all its threads, from the run record) over the "
      "iterations it played; local swarm on loopback with Prometheus endpoints on; one run per seed and timing. "
      "Target (issue 12): ratio at most 2, info received at least 0.95 in realtime.",
-     ["-m", "services.bench_agent", "--duration-s", "15", "--seeds", "{seeds}"]),
+     ["-m", "tools.bench.agent", "--duration-s", "15", "--seeds", "{seeds}"]),
 ]
 
 
@@ -128,7 +129,7 @@ def script_sections(quick: bool) -> list[str]:
 def plugin_sections(quick: bool) -> list[str]:
     """Returns the rows of benchmark modules with `markdown(quick) -> list[str]` (the batched engine)."""
     rows: list[str] = []
-    for module in ("services.reproduce_bench",):
+    for module in ("tools.reproduce.bench",):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError:
@@ -159,4 +160,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

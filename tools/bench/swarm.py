@@ -1,6 +1,6 @@
 """Benchmark of the swarm's wire: plan latency agent-to-agent through a Zenoh router, bytes per plan message.
 
-    nice .venv/bin/python -m services.bench_swarm --messages 500 [--models build/models-quick]
+    nice .venv/bin/python -m tools.bench.swarm --messages 500 [--models build/models-quick]
 
 Prints Markdown rows for BENCHMARKS.md. Latency: a router process on loopback, two client sessions
 (sender and receiver); each message is a real plan: codec.encode (batch 1) -> Plan -> wire.encode
@@ -24,6 +24,7 @@ import zenoh
 from dmpc.codec import CodecError, codec_names, make_codec
 from schemas import keys, wire
 from schemas.messages import Plan
+from services.environment import configure_core
 from services.settings import client_config
 from services.swarm import REPO, free_port, wait_for_port
 
@@ -77,7 +78,7 @@ def latency_s(codec, horizon: int, endpoint: str, messages: int, gap_s: float, s
 
 def main(argv: list[str] | None = None) -> int:
     """Prints the Markdown rows; returns the exit code."""
-    p = argparse.ArgumentParser(prog="python -m services.bench_swarm", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m tools.bench.swarm", description=__doc__.splitlines()[0])
     p.add_argument("--messages", type=int, default=500, help="plans per codec for the latency (bounded)")
     p.add_argument("--models", type=Path, default=None, help="folder of codec bundles (default: models/)")
     p.add_argument("--gap-ms", type=float, default=2.0, help="pause between plans")
@@ -118,4 +119,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

@@ -1,6 +1,6 @@
 """Benchmark: what an agent process costs beyond its maths (CPU per iteration, swarm vs in-process).
 
-    nice .venv/bin/python -m services.bench_agent --agents 4 --iterations 27 --duration-s 15 --codec shred --seeds 6 7 8
+    nice .venv/bin/python -m tools.bench.agent --agents 4 --iterations 27 --duration-s 15 --codec shred --seeds 6 7 8
 
 For each seed, in one run: `dmpc simulate` of the scenario in this process (process CPU of the
 closed loop, after a warm-up step, divided by N x steps x p_bar agent iterations), then the same
@@ -25,6 +25,7 @@ from dmpc.agent import SolverConfig
 from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.scenarios import test_scenario
+from services.environment import configure_core
 from services.swarm import Swarm, SwarmOptions
 
 
@@ -95,4 +96,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    configure_core()
     sys.exit(main())

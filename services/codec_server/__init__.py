@@ -1,0 +1,1 @@
+"""The codec server: serves codec bundles on Zenoh (`dmpc codec-server`)."""
