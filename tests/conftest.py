@@ -18,3 +18,16 @@ def global_state_unchanged():
     after = {k: v for k, v in os.environ.items() if k != "PYTEST_CURRENT_TEST"}
     assert after == env, "a test changed os.environ"
     assert np.array_equal(np.random.get_state()[1], rng), "a test used the global numpy RNG"
+
+
+@pytest.fixture
+def session():
+    """A Zenoh peer session on loopback (no scouting), for the tests of the node base and the services on it."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    with zenoh.open(conf) as s:
+        yield s

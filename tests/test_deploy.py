@@ -72,7 +72,8 @@ AGENT_METRICS = {
 }
 SWARM_METRICS = {"dmpc_swarm_info_received_ratio": "gauge", "dmpc_swarm_value_function": "gauge",
                  "dmpc_swarm_time_step": "gauge", "dmpc_swarm_agents_alive": "gauge", "dmpc_swarm_agent_up": "gauge"}
-METRIC_LABELS = {"swarm", "codec", "agent", "peer", "outcome", "le", "instance", "job", "fleet", "key", "reason", "source", "codec_version", "result", "command"}
+METRIC_LABELS = {"swarm", "codec", "agent", "peer", "outcome", "le", "instance", "job", "fleet", "key", "reason", "source",
+                 "codec_version", "result", "command"}
 
 
 def _series_names() -> set[str]:

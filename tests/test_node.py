@@ -5,9 +5,6 @@
 
 import time
 
-import pytest
-import zenoh
-
 from services.node import Node, Presence, Received
 
 
@@ -21,16 +18,6 @@ class _Recorder(Node):
 
     def overflow(self, topic):
         self.dropped.append(topic)
-
-
-@pytest.fixture
-def session():
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-    with zenoh.open(conf) as s:
-        yield s
 
 
 def test_samples_become_events_that_wait_handles_until_done(session):

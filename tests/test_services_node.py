@@ -14,8 +14,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
-import zenoh
 from prometheus_client import REGISTRY
 
 from schemas import keys, wire
@@ -26,16 +24,6 @@ from services.simulator.config import SimulatorConfig
 from services.simulator.main import SimulatorNode
 
 LOG = logging.getLogger("test")
-
-
-@pytest.fixture
-def session():
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-    with zenoh.open(conf) as s:
-        yield s
 
 
 def _until(condition, timeout_s: float = 5.0) -> bool:
