@@ -111,8 +111,8 @@ def test_the_server_stores_an_upload_announces_it_and_serves_every_version(shipp
             sub = session.declare_subscriber(keys.codec_version_key("versions", "*"),
                                              lambda s: announced.append(wire.decode(s.payload.to_bytes(), CodecVersion)))
             assert _served(session, keys.codec_key("versions", "shred")), "the server never answered"
-            (first,) = [wire.decode(r.ok.payload.to_bytes(), CodecVersion)
-                        for r in session.get(keys.codec_version_key("versions", "shred"), timeout=5) if r.ok]
+            (first,) = [wire.decode(r.ok.payload.to_bytes(), CodecVersion)  # asked until the queryable is declared
+                        for r in _served(session, keys.codec_version_key("versions", "shred"))]
             assert first.version == 1
             session.put(keys.codec_upload_key("versions", "shred"), _version(shipped, tmp_path, 2, poison=True))
             session.put(keys.codec_upload_key("versions", "shred"), _version(shipped, tmp_path, 2))

@@ -48,10 +48,10 @@ class CodecServer(Node):
                  public_key: bytes | None = None):
         super().__init__(session, max_queued=MAX_UPLOADS_QUEUED)
         self.swarm, self.store, self.log, self.public_key = swarm, store, log, public_key
-        self.queryables = [session.declare_queryable(keys.codec_key(swarm, "*"), self._on_bundle_query),
-                           session.declare_queryable(keys.codec_version_key(swarm, "*"), self._on_version_query)]
-        if store.versions_dir is not None:
+        if store.versions_dir is not None:  # first: once a queryable answers, uploads are heard too
             self.subscribe("upload", keys.codec_upload_key(swarm, "*"))
+        self.queryables = [session.declare_queryable(keys.codec_version_key(swarm, "*"), self._on_version_query),
+                           session.declare_queryable(keys.codec_key(swarm, "*"), self._on_bundle_query)]
         for name in store.names():
             LATEST.labels(swarm, name).set(store.latest(name))
 
