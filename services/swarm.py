@@ -3,7 +3,8 @@
     dmpc swarm --agents 4 --codec none --timing realtime --duration-s 20 --out runs/swarm-demo
 
 Starts a Zenoh router (`python -m services.router`), the metrics service, N agents and the
-simulator as separate OS processes on 127.0.0.1 with free ports, shows progress on stderr, prints
+simulator as separate OS processes on 127.0.0.1 with free ports (with --trainer also a codec server
+and the live codec trainer: `dmpc swarm --codec shred --runs 3 --trainer`), shows progress on stderr, prints
 one JSON line (the keys of `dmpc simulate`, `info_received_per_agent` among them) and leaves the
 run folder (summary.json, trajectory.csv, record.jsonl, logs/) in --out. Stops everything on
 Ctrl-C too. `Swarm` is the same thing as a context manager, for tests and benchmarks.
@@ -93,6 +94,9 @@ class SwarmOptions:
     log_level: str = "info"
     start_timeout_s: float = 120.0
     secure: Path | None = None  # credentials of `dmpc secure init` (its swarm name and N are used)
+    runs: int = 1  # scenarios played one after the other (the same one: --seed)
+    trainer: bool = False  # with a codec server (versions in <out>/codec-versions) and the live codec trainer
+    sample_every: int = 10  # with the trainer: one raw plan in this many goes to it
 
 
 class Swarm:
@@ -110,6 +114,8 @@ class Swarm:
             options.swarm = meta["swarm"]
             self.endpoint = f"tls/localhost:{self.router_port}"  # the router certificate names localhost
         n = options.agents
+        if options.trainer and options.secure is not None:
+            raise ValueError("--trainer runs on the plain loopback bus only (its credentials are not in `dmpc secure init`)")
         self.agent_ports = [free_port() if options.metrics else 0 for _ in range(n)]
         self.metrics_port = free_port() if options.metrics else 0
         self.procs: dict[str, subprocess.Popen] = {}
@@ -160,14 +166,26 @@ class Swarm:
         if not wait_for_port(self.router_port, 15.0):
             self.stop()
             raise RuntimeError(f"router did not listen on {self.endpoint}; see {self.out}/logs/router.log")
+        runs = str(o.runs)
         self._spawn("metrics", ["-m", "services.metrics", *self.connection("metrics"), "--out", str(self.out.resolve()),
-                                "--flat", "--runs", "1", "--metrics-port", str(self.metrics_port),
-                                "--metrics-host", "127.0.0.1"])
+                                *(["--flat"] if o.runs == 1 else []), "--runs", runs,
+                                "--metrics-port", str(self.metrics_port), "--metrics-host", "127.0.0.1"])
+        if o.trainer:
+            models = ["--models", str(Path(o.models).resolve())] if o.models else []
+            self._spawn("codec-server", ["-m", "services.codec_server", *self.connection("codec-server"),
+                                         "--metrics-port", "0", "--versions", str((self.out / "codec-versions").resolve()),
+                                         *models])
+            self._spawn("codec-trainer", ["-m", "services.codec_trainer.service", *self.connection("codec-trainer"),
+                                          "--metrics-port", "0", "--codec", o.codec, "--train-every", "1",
+                                          "--train-seconds", "60", "--torch-threads", "1",
+                                          "--data", str((self.out / "codec-trainer").resolve()), *models])
         agent_flags = ["--agents", str(o.agents), "--horizon", str(o.horizon), "--codec", o.codec,
-                       "--direction", o.direction, "--combination", o.combination, "--runs", "1",
+                       "--direction", o.direction, "--combination", o.combination, "--runs", runs,
                        "--sync-timeout-s", str(o.sync_timeout_s), "--metrics-host", "127.0.0.1"]
         if o.policy:
             agent_flags += ["--policy", o.policy]
+        if o.trainer:
+            agent_flags += ["--sample-every", str(o.sample_every)]
         if o.models:
             agent_flags += ["--models", str(Path(o.models).resolve())]
         for i in range(o.agents):
@@ -177,7 +195,7 @@ class Swarm:
                                   "--horizon", str(o.horizon), "--iterations", str(o.iterations),
                                   "--duration-s", str(o.duration_s), "--seed", str(o.seed), "--plant", o.plant,
                                   "--codec", o.codec, "--timing", o.mode, "--run-id", self.run_id,
-                                  "--wait-for-metrics", "--runs", "1", "--metrics-port", "0",
+                                  "--wait-for-metrics", "--runs", runs, "--metrics-port", "0",
                                   "--start-timeout-s", str(o.start_timeout_s)])
         return self
 
@@ -204,7 +222,7 @@ class Swarm:
         """Waits for the run to end; returns its summary (summary.json); raises TimeoutError."""
         o = self.options
         steps = run_steps(o.duration_s)
-        limit = timeout_s or (o.start_timeout_s + 60.0 + steps * (0.5 if o.mode == "realtime" else 2.0))
+        limit = timeout_s or (o.start_timeout_s + 60.0 + o.runs * steps * (0.5 if o.mode == "realtime" else 2.0))
         deadline = time.monotonic() + limit
         watcher = _ProgressWatcher(self, on_step) if on_step else None
         try:
@@ -222,10 +240,19 @@ class Swarm:
         finally:
             if watcher:
                 watcher.close()
-        summary_path = self.out / "summary.json"
-        if not summary_path.exists():
-            raise RuntimeError(f"no summary written; simulator exit {sim.returncode}; logs in {self.out}/logs")
-        summary = json.loads(summary_path.read_text())
+        if o.runs == 1:
+            paths = [self.out / "summary.json"]
+        else:  # the simulator names run k <run id>-k, the metrics service records it in <out>/<run id>-k/
+            paths = [self.out / f"{self.run_id}-{k}" / "summary.json" for k in range(o.runs)]
+        missing = [str(p) for p in paths if not p.exists()]
+        if missing:
+            raise RuntimeError(f"no summary written ({', '.join(missing)}); simulator exit {sim.returncode}; "
+                               f"logs in {self.out}/logs")
+        summaries = [json.loads(p.read_text()) for p in paths]
+        summary = dict(summaries[-1])
+        if o.runs > 1:  # the last run's keys, and one line per run
+            summary["runs"] = [{k: s.get(k) for k in ("run_id", "final_cost", "info_received", "codec_version_per_agent")}
+                               for s in summaries]
         summary["swarm_wall_seconds"] = round(time.monotonic() - self.started, 3)
         summary["exit_codes"] = {name: p.poll() for name, p in self.procs.items()}
         return summary
@@ -267,6 +294,10 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
     from services.cli import UsageError
     from services.runs import validated
 
+    if args.runs < 1 or args.sample_every < 1:
+        raise UsageError("dmpc swarm: --runs and --sample-every must be at least 1")
+    if args.trainer and args.codec not in ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae"):
+        raise UsageError(f"dmpc swarm: --trainer trains a learned codec; --codec {args.codec} is not one")
     if args.channel != "ideal":
         raise UsageError("dmpc swarm: --channel must be ideal; real links (tc on veth pairs) give the swarm its channel")
     validated(args)  # the same checks as `dmpc simulate`: agents, horizon, codec loads and fits
@@ -276,7 +307,8 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
                         policy=args.policy, direction=args.direction, combination=args.combination,
                         models=args.models, mode=args.timing, out=out, metrics=not args.no_metrics,
                         sync_timeout_s=args.sync_timeout_s, log_level=args.log_level,
-                        secure=Path(args.secure) if args.secure else None)
+                        secure=Path(args.secure) if args.secure else None, runs=args.runs, trainer=args.trainer,
+                        sample_every=args.sample_every)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -293,6 +325,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sync-timeout-s", type=float, default=10.0, help="sync timing: longest wait for a plan, in seconds")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
                    help="log level of the services (their logs go to <out>/logs/)")
+    p.add_argument("--runs", type=int, default=1, help="runs of the scenario, one after the other (default 1)")
+    p.add_argument("--trainer", action="store_true",
+                   help="also start a codec server and the live codec trainer: it learns from the agents' plans after "
+                        "every run and publishes a new version of --codec, which the agents use from their next run")
+    p.add_argument("--sample-every", type=int, default=10, help="with --trainer: one raw plan in this many goes to it")
     p.add_argument("--secure", default=None, metavar="DIR",
                    help="credentials of `dmpc secure init` (TLS, passwords, access control; its swarm name and N). "
                         "Without it the bus is plain TCP on loopback, and the launcher says so")

@@ -1,0 +1,34 @@
+"""`dmpc swarm --runs K [--trainer]`: K runs one after the other, one record each; the trainer's checks at the door.
+
+    .venv/bin/pytest tests/test_swarm_runs.py
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.swarm import Swarm, SwarmOptions
+from services.swarm import cli as swarm_cli
+
+
+def test_two_runs_each_get_their_record_and_the_summary_lists_both(tmp_path):
+    options = SwarmOptions(agents=2, duration_s=5.0, runs=2, mode="sync", out=tmp_path / "s", metrics=False)
+    with Swarm(options) as swarm:
+        summary = swarm.wait(timeout_s=240)
+    assert [r["run_id"] for r in summary["runs"]] == [f"{options.swarm}-0", f"{options.swarm}-1"]
+    for k in range(2):  # the same scenario twice, sync timing: the same trajectory
+        record = json.loads((tmp_path / "s" / f"{options.swarm}-{k}" / "summary.json").read_text())
+        assert record["steps"] == 20 and record["codec_version_per_agent"] == [1, 1]
+    assert summary["runs"][0]["final_cost"] == summary["runs"][1]["final_cost"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--trainer", "--codec", "dct10"], "not one"),
+    (["--runs", "0"], "at least 1"),
+])
+def test_bad_trainer_settings_are_refused_with_one_line(argv, message, capsys, tmp_path):
+    assert swarm_cli([*argv, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
