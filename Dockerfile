@@ -79,7 +79,7 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/* /var/cache/apt/*.bin \
     && groupadd --system --gid 10001 dmpc \
     && useradd --no-log-init --system --uid 10001 --gid 10001 --create-home --home-dir /home/dmpc dmpc \
-    && mkdir -p /var/cache/dmpc /var/lib/dmpc/runs \
+    && mkdir -p /var/cache/dmpc /var/lib/dmpc/runs /var/lib/dmpc/codec-versions \
     && chown -R dmpc:dmpc /var/cache/dmpc /var/lib/dmpc
 COPY --from=deps /opt/venv /opt/venv
 COPY --from=deps /app /app

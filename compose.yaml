@@ -120,13 +120,18 @@ services:
 
   codec-server:
     <<: *dmpc
-    # The shipped codecs as signed by the swarm (dmpc secure init copies and signs them into secrets/models).
-    command: ["dmpc", "codec-server", "--models", "/var/lib/dmpc/models"]
+    # The shipped codecs as signed by the swarm (dmpc secure init copies and signs them into secrets/models) are
+    # version 1; new versions of the live codec trainer (`dmpc codec-trainer`, README) are stored in the volume
+    # codec-versions once checked, signed by the swarm's codec-signing key among the checks.
+    command: ["dmpc", "codec-server", "--models", "/var/lib/dmpc/models", "--versions", "/var/lib/dmpc/codec-versions",
+              "--codec-public-key", "/run/secrets/codec-signing.pub"]
     secrets:
       - source: zenoh-codec-server
         target: zenoh.json5
+      - *codec-key
     volumes:
       - ${DMPC_SECRETS:-./secrets}/models:/var/lib/dmpc/models:ro
+      - codec-versions:/var/lib/dmpc/codec-versions
     depends_on:
       router:
         condition: service_healthy
@@ -282,5 +287,6 @@ secrets:
 
 volumes:
   runs:
+  codec-versions:
   prometheus-data:
   grafana-data:

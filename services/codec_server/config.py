@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from services.settings import ConnectionSettings
 
@@ -20,3 +20,8 @@ class CodecServerConfig(ConnectionSettings):
                                                    "are refused")
     codec_public_key: Path | None = Field(None, description="the swarm's codec-signing.pub: uploads must be signed")
     metrics_port: int = Field(0, ge=0, le=65535, description="Prometheus HTTP port (0: none)")
+
+    @field_validator("codec_public_key", "versions", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value):
+        return None if value == "" else value  # DMPC_CODEC_PUBLIC_KEY="" (the insecure override): no check
