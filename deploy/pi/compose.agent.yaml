@@ -40,6 +40,7 @@ services:
       DMPC_NO_MULTICAST_SCOUTING: "true"
       DMPC_METRICS_PORT: "9100"
       DMPC_LOG_LEVEL: info
+      DMPC_SAMPLE_EVERY: ${DMPC_SAMPLE_EVERY:-0}           # one raw plan in this many to the live codec trainer
     volumes:
       - ./zenoh.json5:/run/dmpc/zenoh.json5:ro
       - ./codec-signing.pub:/run/dmpc/codec-signing.pub:ro
