@@ -120,6 +120,14 @@ MODELS = (CodecBundle, CodecVersion, PlanSample, TrainRequest)
 SIGNATURE_FILE = "manifest.sig"
 
 
+def manifest_version(manifest: dict) -> int:
+    """Returns a bundle manifest's version (bundles from before versions are version 1); raises BundleError."""
+    version = manifest.get("version", 1)
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise BundleError(f"manifest version must be a positive integer, got {version!r}")
+    return version
+
+
 def pack_bundle(folder: Path | str) -> bytes:
     """Returns the wire bytes of the bundle in `folder` (manifest.json, the files it lists, manifest.sig if any)."""
     folder = Path(folder)

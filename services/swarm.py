@@ -59,6 +59,17 @@ def terminate(procs: list[subprocess.Popen], grace_s: float = STOP_GRACE_S) -> N
             proc.wait(timeout=5)
 
 
+def start_process(args: list[str], log: Path) -> subprocess.Popen:
+    """Returns `python ARGS` started from this source tree, its output appended to `log`, in a session of its own
+    (Ctrl-C reaches the launcher only, which stops the children in order)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    env.setdefault("OMP_NUM_THREADS", "1")
+    with open(log, "a") as out:
+        return subprocess.Popen([sys.executable, *args], stdout=out, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True, cwd=str(REPO))
+
+
 def wait_for_port(port: int, timeout_s: float) -> bool:
     """Returns True once 127.0.0.1:port accepts connections, False after timeout_s."""
     deadline = time.monotonic() + timeout_s
@@ -141,17 +152,9 @@ class Swarm:
         return conf
 
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
-        env.setdefault("OMP_NUM_THREADS", "1")
         self.args[name] = args
-        log = open(self.out / "logs" / f"{name}.log", "a")
-        # Own session: Ctrl-C reaches the launcher only, which stops the children in order.
-        proc = subprocess.Popen([sys.executable, *args], stdout=log, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True, cwd=str(REPO))
-        log.close()
-        self.procs[name] = proc
-        return proc
+        self.procs[name] = start_process(args, self.out / "logs" / f"{name}.log")
+        return self.procs[name]
 
     def start(self) -> Swarm:
         """Starts router, metrics, agents and simulator; returns self once the router listens."""
@@ -296,7 +299,9 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
 
     if args.runs < 1 or args.sample_every < 1:
         raise UsageError("dmpc swarm: --runs and --sample-every must be at least 1")
-    if args.trainer and args.codec not in ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae"):
+    from dmpc.onnx_codec import LEARNED
+
+    if args.trainer and args.codec not in LEARNED:
         raise UsageError(f"dmpc swarm: --trainer trains a learned codec; --codec {args.codec} is not one")
     if args.channel != "ideal":
         raise UsageError("dmpc swarm: --channel must be ideal; real links (tc on veth pairs) give the swarm its channel")

@@ -14,9 +14,7 @@ says so.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -26,16 +24,15 @@ import zenoh
 
 from schemas import keys, wire
 from schemas.codec import CodecVersion
-from services.swarm import REPO, free_port, terminate, wait_for_port
+from services.settings import client_config
+from services.swarm import free_port, start_process, terminate, wait_for_port
 
 pytest.importorskip("torch")
 SWARM = "live"
 
 
 def _spawn(name: str, args: list[str], logs: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    with open(logs / f"{name}.log", "w") as log:
-        return subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+    return start_process(["-m", *args], logs / f"{name}.log")
 
 
 def _until(condition, timeout_s: float, what: str, procs: dict) -> None:
@@ -58,11 +55,7 @@ def test_a_trained_version_reaches_the_agents_at_the_next_run(tmp_path):
     session = None
     try:
         assert wait_for_port(port, 20.0), "router did not listen"
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        session = zenoh.open(conf)
+        session = zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
         session.declare_subscriber(keys.codec_version_key(SWARM, "shred"),
                                          lambda s: announced.append(wire.decode(s.payload.to_bytes(), CodecVersion)))
         procs["codec-server"] = _spawn("codec-server", ["services.codec_server", *bus, "--metrics-port", "0",

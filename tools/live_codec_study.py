@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -32,15 +31,13 @@ from schemas import keys, wire
 from schemas.codec import CodecVersion, TrainRequest
 from services.environment import configure_core
 from services.settings import client_config
-from services.swarm import REPO, free_port, terminate, wait_for_port
+from services.swarm import free_port, start_process, terminate, wait_for_port
 
 SWARM = "study"
 
 
 def _spawn(name: str, args: list[str], logs: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    with open(logs / f"{name}.log", "w") as log:
-        return subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+    return start_process(["-m", *args], logs / f"{name}.log")
 
 
 def record_and_train(args: argparse.Namespace, out: Path) -> Path:

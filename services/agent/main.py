@@ -38,7 +38,7 @@ from dmpc.formation import InputBox
 from dmpc.onnx_codec import default_models_dir
 from dmpc.problem import FormationProblem, warm_up
 from schemas import keys, wire
-from schemas.codec import CodecVersion, PlanSample
+from schemas.codec import SIGNATURE_FILE, BundleError, CodecVersion, PlanSample, manifest_version, unpack_bundle, verify_manifest
 from schemas.messages import MAX_PAYLOAD_BYTES, AgentStats, Input, RunControl, State
 from services.agent import telemetry as tm
 from services.agent.config import AgentConfig
@@ -76,11 +76,17 @@ class CodecRefused(Exception):
 
 
 def codec_version(codec: Codec) -> int:
-    """Returns the version of a codec's bundle (its manifest's "version"; 1 for bundles from before versions
-    and for codecs without a bundle)."""
-    manifest = getattr(codec, "manifest", None) or {}
-    version = manifest.get("version", 1)
-    return version if isinstance(version, int) and version >= 1 else 1
+    """Returns the version of a codec's bundle (1 for bundles from before versions and codecs without a bundle)."""
+    return manifest_version(getattr(codec, "manifest", None) or {})
+
+
+def unfit(codec: Codec, horizon: int) -> str | None:
+    """Returns why an agent of horizon H cannot run the codec, or None when it can."""
+    if not codec.supports(horizon):
+        return f"codec {codec.name} does not support horizon {horizon}"
+    if codec.latent_size(horizon) * codec.latent_dtype.itemsize > MAX_PAYLOAD_BYTES:
+        return f"codec {codec.name}'s latent at horizon {horizon} exceeds a plan message"
+    return None
 
 
 def load_codec(config: AgentConfig, session: zenoh.Session, log) -> Codec:
@@ -89,8 +95,6 @@ def load_codec(config: AgentConfig, session: zenoh.Session, log) -> Codec:
     With --codec-public-key, a bundle (served or local) must carry the swarm's signature of its manifest;
     a refused one is counted (dmpc_codec_bundles_refused_total) and logged, and with none left CodecRefused.
     A pinned version (`--codec shred@2`) is taken from the codec server or from a local bundle of that version."""
-    from schemas.codec import SIGNATURE_FILE, BundleError, verify_manifest
-
     name, pinned = keys.codec_ref(config.codec)
     local = Path(config.models) if config.models else None
     public_key = config.codec_public_key.read_bytes() if config.codec_public_key else None
@@ -128,16 +132,14 @@ def fetch_codec(session: zenoh.Session, swarm: str, name: str, version: int | No
                 public_key: bytes | None) -> Codec | None:
     """Returns the codec of the first bundle the codec server answers codec/<name>[@<version>] with (verified,
     given the key; of that version, when asked for one), or None when nothing answers."""
-    from schemas.codec import BundleError, unpack_bundle
-
     for reply in session.get(keys.codec_key(swarm, name, version), timeout=timeout_s):
         if reply.ok is None:
             continue
         root = Path(tempfile.mkdtemp(prefix="dmpc-codec-"))
         (root / name).mkdir()
-        manifest = unpack_bundle(reply.ok.payload.to_bytes(), root / name, public_key)
-        if version is not None and manifest.get("version", 1) != version:
-            raise BundleError(f"asked for {name}@{version}, the server answered version {manifest.get('version', 1)}")
+        served = manifest_version(unpack_bundle(reply.ok.payload.to_bytes(), root / name, public_key))
+        if version is not None and served != version:
+            raise BundleError(f"asked for {name}@{version}, the server answered version {served}")
         return make_codec(name, InputBox(), root)
     return None
 
@@ -151,18 +153,17 @@ class AgentNode(Node):
         self.index, self.agents, self.horizon = config.agent_id, config.agents, config.horizon
         self.problem = FormationProblem(self.agents, self.horizon, box=InputBox())
         self.codec_name, self.pinned = keys.codec_ref(config.codec)  # `shred@2` pins version 2
-        self.codec_version = self.announced = codec_version(codec)  # in use; the newest the codec server announced
+        self.public_key = config.codec_public_key.read_bytes() if config.codec_public_key else None
         self.ids = (config.swarm, self.codec_name, str(self.index))  # telemetry.IDS
         tm.declare(self.ids, [j for j in range(self.agents) if j != self.index], OUTCOMES)
         self.metric = tm.bound(self.ids)
         self.stopping = threading.Event()
         self.alive: set[int] = set()
-        self.latent_dtype = np.dtype(codec.latent_dtype).newbyteorder("<")
-        self.latent_size = codec.latent_size(self.horizon)
         self.plan_bound = BOX_SLACK * self.problem.box.upper  # (2,)
         self.inbox = Inbox(self.index, self.agents, self.horizon)
         self.received: list[wire.PlanFields] = []  # valid plan messages whose payloads are not decoded yet, in arrival order
-        self.batch_exact: dict[int, bool] = {}  # batch size -> decoding that many at once equals one at a time
+        self._use(codec)
+        self.announced = self.codec_version  # the newest version the codec server announced
         self.reported: Counter[tuple[int | str, str]] = Counter()  # outcomes already on Prometheus
         self.run: RunControl | None = None
         self.next_state: State | None = None
@@ -406,17 +407,12 @@ class AgentNode(Node):
         """Between runs: switches to the newest announced version of the codec, if it fetches and checks out."""
         if self.announced <= self.codec_version:
             return
-        from schemas.codec import BundleError
-
-        public_key = self.config.codec_public_key.read_bytes() if self.config.codec_public_key else None
         try:
             codec = fetch_codec(self.session, self.config.swarm, self.codec_name, self.announced,
-                                max(self.config.codec_query_timeout_s, 1.0), public_key)
-            if codec is None:
-                raise CodecError("the codec server did not answer")
-            if not codec.supports(self.horizon) or codec.latent_size(self.horizon) * codec.latent_dtype.itemsize > \
-                    MAX_PAYLOAD_BYTES:
-                raise CodecError(f"it does not support horizon {self.horizon}")
+                                max(self.config.codec_query_timeout_s, 1.0), self.public_key)
+            problem = "the codec server did not answer" if codec is None else unfit(codec, self.horizon)
+            if problem:
+                raise CodecError(problem)
         except BundleError as err:
             tm.CODEC_BUNDLES_REFUSED.labels(*self.ids, "served").inc()
             self.log.warning("codec %s@%d refused (%s); staying on version %d", self.codec_name, self.announced, err,
@@ -428,12 +424,16 @@ class AgentNode(Node):
                              self.codec_version)
             self.announced = self.codec_version
             return
-        self.codec, self.codec_version = codec, self.announced
-        self.latent_dtype = np.dtype(codec.latent_dtype).newbyteorder("<")
-        self.latent_size = codec.latent_size(self.horizon)
-        self.batch_exact = {}
+        self._use(codec)
         self.warm_up()
         self.log.info("codec %s@%d in use from this run on", self.codec_name, self.codec_version)
+
+    def _use(self, codec: Codec) -> None:
+        """Takes a codec into use (at start, or between runs): its version, latent layout, no batch size checked."""
+        self.codec, self.codec_version = codec, codec_version(codec)
+        self.latent_dtype = np.dtype(codec.latent_dtype).newbyteorder("<")
+        self.latent_size = codec.latent_size(self.horizon)
+        self.batch_exact: dict[int, bool] = {}  # batch size -> decoding that many at once equals one at a time
 
     def _publish_sample(self, run: RunControl, t: int, p: int, plan: np.ndarray) -> None:
         """Publishes one raw plan for the live codec trainer (sample/<i>)."""
@@ -610,11 +610,12 @@ def main(config: AgentConfig) -> int:
     with service_session(config, f"agent-{config.agent_id}") as (session, log):
         try:
             codec = load_codec(config, session, log)
-        except (CodecError, CodecRefused, OSError) as err:  # OSError: an unreadable --codec-public-key
+        except (CodecError, CodecRefused, BundleError, OSError) as err:  # OSError: an unreadable --codec-public-key
             log.error("%s", err)
             return 2
-        if not codec.supports(config.horizon):
-            log.error("codec %s does not support horizon %d", codec.name, config.horizon)
+        problem = unfit(codec, config.horizon)
+        if problem:
+            log.error("%s", problem)
             return 2
         node = AgentNode(config, session, codec, log)
         signal.signal(signal.SIGTERM, lambda *_: node.stopping.set())

@@ -35,12 +35,6 @@ LATEST = Gauge("dmpc_codec_latest_version", "Latest version of each codec the se
 MAX_UPLOADS_QUEUED = 8  # bundles are up to 16 MB each: a flood is dropped at the door
 
 
-def bundles(models) -> dict[str, bytes]:
-    """Returns {name: wire bytes} of the latest version of every bundle under `models`."""
-    store = CodecStore(models)
-    return {name: store.packed(name) for name in store.names()}
-
-
 class CodecServer(Node):
     """Answers codec queries on one session from a CodecStore, and stores checked uploads when it may."""
 

@@ -20,17 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.codec import BundleError, CodecVersion, decode_bundle, pack_bundle, unpack_bundle
+from schemas.codec import BundleError, CodecVersion, decode_bundle, manifest_version, pack_bundle, unpack_bundle
 
 PROBE_PLANS = 16  # plans encoded and decoded to check an upload
-
-
-def manifest_version(manifest: dict) -> int:
-    """Returns a manifest's version (bundles from before versions are version 1)."""
-    version = manifest.get("version", 1)
-    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
-        raise BundleError(f"manifest version must be a positive integer, got {version!r}")
-    return version
 
 
 def probe(folder: Path, name: str) -> None:

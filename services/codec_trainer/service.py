@@ -58,6 +58,7 @@ from schemas.codec import (
     CodecVersion,
     PlanSample,
     TrainRequest,
+    manifest_version,
     pack_bundle,
     sign_manifest,
     unpack_bundle,
@@ -266,12 +267,15 @@ class Parent:
         from dmpc.onnx_codec import read_manifest
 
         manifest = read_manifest(folder, "onnx")
+        try:
+            manifest_version(manifest)
+        except BundleError as err:
+            raise CodecError(f"codec bundle {folder}: {err}") from None
         return cls(folder, manifest, (folder / "manifest.json").read_text(), source)
 
     @property
     def version(self) -> int:
-        v = self.manifest.get("version", 1)  # bundles from before versions are version 1
-        return v if isinstance(v, int) and not isinstance(v, bool) and v >= 1 else 1
+        return manifest_version(self.manifest)
 
     @property
     def sha256(self) -> str:
