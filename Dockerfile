@@ -4,10 +4,11 @@
 #   make images                                     # both architectures, offline-capable (deploy/images.sh)
 #   docker buildx build --target runtime -t dmpc-agent:local .              # what compose.yaml builds
 #   docker buildx build --platform linux/amd64,linux/arm64 --target runtime -t REGISTRY/dmpc-agent:0.1.0 --push .
-#   docker buildx build --target trainer -t dmpc-trainer:local .           # + torch, for `dmpc train`
+#   docker buildx build --target trainer -t dmpc-trainer:local .           # + torch: dmpc codec-trainer, dmpc train
+#   deploy/images.sh --arch amd64 --trainer                                 # the same, torch from a local wheel if any
 #
 # runtime: agent, simulator, metrics, codec-server and router (`dmpc <service>`); no torch, no gcc.
-# trainer: runtime + gcc + torch (CPU wheels) + onnx + optuna for the codec-trainer.
+# trainer: runtime + gcc + torch (CPU wheels) + onnx + optuna for the codec trainer (compose profile `trainer`).
 #
 # PYTHON_IMAGE is any Debian bookworm image with Python 3.11: the official python:3.11-slim-bookworm,
 # or, where no registry answers, dmpc-base:bookworm-<arch> made from Debian packages
@@ -100,10 +101,14 @@ HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
 ENTRYPOINT ["/usr/bin/tini", "--"]
 CMD ["dmpc", "agent"]
 
-# trainer: the codec-trainer (`dmpc train ...`) with torch, and gcc for the kernels of the
-# recording's sizes. CPU wheels from PyTorch's index for both architectures: PyPI's torch 2.13 wheels
-# pull the CUDA libraries (several GB), on arm64 too. The runtime pins stay as they are (-c). Not
-# needed to run a swarm.
+# torch_wheels: a folder with a CPU wheel of torch 2.13.0, when PyTorch's index cannot be reached (offline sites,
+# this project's machines): `--build-context torch_wheels=DIR` (deploy/images.sh --trainer finds one). Empty
+# otherwise, and the trainer takes torch from TORCH_INDEX_URL.
+FROM scratch AS torch_wheels
+
+# trainer: the codec trainer (`dmpc codec-trainer`, `dmpc train ...`) with torch, and gcc for the kernels
+# of the recording's sizes. CPU wheels only: PyPI's torch 2.13 wheels for x86_64 pull the CUDA
+# libraries (several GB). The runtime pins stay as they are (-c). Not needed to run a swarm.
 FROM app AS trainer
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 USER 0:0
@@ -112,13 +117,19 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*
 COPY deploy/requirements-runtime.txt /tmp/requirements-runtime.txt
-RUN --mount=type=secret,id=pip_cert \
+# torch_from is two words on purpose (SC2086).
+# hadolint ignore=SC2086
+RUN --mount=type=secret,id=pip_cert --mount=type=bind,from=torch_wheels,target=/wheels \
     if [ -s /run/secrets/pip_cert ]; then export PIP_CERT=/run/secrets/pip_cert; fi \
-    && python -m ensurepip -q \
-    && python -m pip install -q --only-binary=:all: --index-url "${TORCH_INDEX_URL}" -c /tmp/requirements-runtime.txt torch==2.13.0 \
-    && python -m pip install -q --only-binary=:all: -c /tmp/requirements-runtime.txt onnx==1.23.2 optuna==5.1.0
+    && python -m ensurepip > /dev/null \
+    && if ls /wheels/torch-2.13.0+cpu-*.whl > /dev/null 2>&1; then torch_from="--find-links /wheels"; \
+       else torch_from="--index-url ${TORCH_INDEX_URL}"; fi \
+    && python -m pip install -q --only-binary=:all: ${torch_from} -c /tmp/requirements-runtime.txt torch==2.13.0 \
+    && python -m pip install -q --only-binary=:all: -c /tmp/requirements-runtime.txt onnx==1.23.2 optuna==5.1.0 \
+    && python -c "import torch; assert not torch.version.cuda, torch.__version__" \
+    && mkdir -p /var/lib/dmpc/trainer && chown 10001:10001 /var/lib/dmpc/trainer
 USER 10001:10001
-CMD ["dmpc", "train", "--help"]
+CMD ["dmpc", "codec-trainer", "--help"]
 
 # runtime: the agent runtime image, last so that a plain `docker build .` gives it.
 FROM app AS runtime

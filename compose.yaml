@@ -18,12 +18,14 @@
 #
 # Profiles: the router side (router, codec-server, metrics, prometheus, grafana) always runs; the
 # local agents and the simulator are the profile `local`, which .env.example turns on
-# (COMPOSE_PROFILES=local). For a Raspberry Pi fleet leave it off and start the simulator when the
+# (COMPOSE_PROFILES=local); the live codec trainer is the profile `trainer` (COMPOSE_PROFILES=local,trainer). For a Raspberry Pi fleet leave it off and start the simulator when the
 # Pis are up: `docker compose run --rm simulator` (deploy/pi/README.md).
 #
 # Optional variables (defaults in brackets): DMPC_AGENTS [4], DMPC_CODEC [none], DMPC_TIMING
 # [realtime], DMPC_ITERATIONS [3], DMPC_DURATION_S [60], DMPC_SEED [0], DMPC_RUNS [1; 0 = run again
-# forever], DMPC_START_TIMEOUT_S [120], DMPC_IMAGE [dmpc-agent:local], DMPC_SECRETS [./secrets].
+# forever], DMPC_START_TIMEOUT_S [120], DMPC_IMAGE [dmpc-agent:local], DMPC_SECRETS [./secrets]; for the
+# trainer: DMPC_SAMPLE_EVERY [0], DMPC_TRAINER_CODEC [shred], DMPC_TRAIN_EVERY [1], DMPC_TRAINER_EPOCHS [20],
+# DMPC_MAX_LOSS_RATIO [1], DMPC_TRAINER_IMAGE [dmpc-trainer:local].
 #
 # More agents: one more agent block below (agent-4 with "--agent-id", "4", and its secret zenoh-agent-4),
 # DMPC_AGENTS=5 in .env, and credentials for 5 agents (make secrets AGENTS=5).
@@ -80,6 +82,7 @@ x-agent: &agent
     DMPC_AGENTS: ${DMPC_AGENTS:-4}
     DMPC_CODEC: ${DMPC_CODEC:-none}
     DMPC_CODEC_PUBLIC_KEY: /run/secrets/codec-signing.pub
+    DMPC_SAMPLE_EVERY: ${DMPC_SAMPLE_EVERY:-0}  # one raw plan in this many for the codec trainer (0: none)
   depends_on:
     router:
       condition: service_healthy
@@ -144,6 +147,37 @@ services:
       retries: 5
       start_period: 30s
       start_interval: 1s
+
+  # The live codec trainer (profile `trainer`; image `deploy/images.sh --trainer`, with torch): records the plans
+  # the agents sample (DMPC_SAMPLE_EVERY) and the plans of `none` runs, trains a new version of DMPC_TRAINER_CODEC
+  # after every DMPC_TRAIN_EVERY runs (or on a `train` request), signs it with the swarm's codec-signing key and
+  # uploads it to the codec server; agents take it at their next run boundary. Refuses a version whose validation
+  # loss exceeds DMPC_MAX_LOSS_RATIO times its parent's.
+  codec-trainer:
+    <<: *dmpc
+    image: ${DMPC_TRAINER_IMAGE:-dmpc-trainer:local}
+    build:
+      context: .
+      target: trainer
+    profiles: [trainer]
+    command: ["dmpc", "codec-trainer", "--data", "/var/lib/dmpc/trainer"]
+    environment:
+      <<: *dmpc-env
+      DMPC_CODEC_SIGNING_KEY: /run/secrets/codec-signing.key
+      DMPC_CODEC: ${DMPC_TRAINER_CODEC:-shred}
+      DMPC_TRAIN_EVERY: ${DMPC_TRAIN_EVERY:-1}
+      DMPC_EPOCHS: ${DMPC_TRAINER_EPOCHS:-20}
+      DMPC_MAX_LOSS_RATIO: ${DMPC_MAX_LOSS_RATIO:-1}
+    secrets:
+      - source: zenoh-codec-trainer
+        target: zenoh.json5
+      - source: codec-signing-key
+        target: codec-signing.key
+    volumes:
+      - trainer-data:/var/lib/dmpc/trainer
+    depends_on:
+      codec-server:
+        condition: service_healthy
 
   metrics:
     <<: *dmpc
@@ -268,12 +302,16 @@ secrets:
     file: ${DMPC_SECRETS:-./secrets}/users.txt
   codec-public-key:
     file: ${DMPC_SECRETS:-./secrets}/codec-signing.pub
+  codec-signing-key:  # the trainer's only: it signs new codec versions
+    file: ${DMPC_SECRETS:-./secrets}/codec-signing.key
   zenoh-monitor:
     file: ${DMPC_SECRETS:-./secrets}/clients/monitor.json5
   zenoh-codec-server:
     file: ${DMPC_SECRETS:-./secrets}/clients/codec-server.json5
   zenoh-metrics:
     file: ${DMPC_SECRETS:-./secrets}/clients/metrics.json5
+  zenoh-codec-trainer:
+    file: ${DMPC_SECRETS:-./secrets}/clients/codec-trainer.json5
   zenoh-simulator:
     file: ${DMPC_SECRETS:-./secrets}/clients/simulator.json5
   zenoh-agent-0:
@@ -288,5 +326,6 @@ secrets:
 volumes:
   runs:
   codec-versions:
+  trainer-data:
   prometheus-data:
   grafana-data:

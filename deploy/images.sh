@@ -3,6 +3,7 @@
 #
 #   deploy/images.sh                     # runtime for amd64 and arm64, and the offline Prometheus
 #   deploy/images.sh --arch amd64        # only some architectures (comma-separated)
+#   deploy/images.sh --trainer           # also dmpc-trainer:local (torch CPU) for this machine: compose profile trainer
 #   PYTHON_IMAGE=python:3.11-slim-bookworm deploy/images.sh     # force the official base image
 #
 # Tags: dmpc-agent:<version>-<arch> for each architecture, dmpc-agent:local for this machine's one
@@ -10,15 +11,19 @@
 # PYTHON_IMAGE when set, else the official python:3.11-slim-bookworm when a registry answers, else
 # dmpc-base:bookworm-<arch> made from Debian packages (deploy/offline/base-image.sh). pip's CA bundle
 # (PIP_CERT, else pip's configured `cert`, else the system bundle) goes in as a build secret, never into
-# a layer. The last stdout line is one JSON object: {"images": {TAG: BYTES}, "base": ..., "seconds": T}.
+# a layer. The trainer's torch comes from a local CPU wheel when TORCH_WHEELS (else pip's configured
+# find-links) is a folder holding torch-2.13.0+cpu for this machine, else from PyTorch's CPU index.
+# The last stdout line is one JSON object: {"images": {TAG: BYTES}, "base": ..., "seconds": T}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 arches="amd64,arm64"
+trainer=0
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --arch) arches="${2:?--arch needs a value}"; shift 2 ;;
-        *) echo "usage: deploy/images.sh [--arch amd64,arm64]" >&2; exit 2 ;;
+        --trainer) trainer=1; shift ;;
+        *) echo "usage: deploy/images.sh [--arch amd64,arm64] [--trainer]" >&2; exit 2 ;;
     esac
 done
 start=$SECONDS
@@ -68,6 +73,22 @@ for arch in "${wanted[@]}"; do
         docker buildx build --load -q -f deploy/offline/prometheus.Dockerfile --build-arg "BASE=${base/python:3.11-slim-bookworm/debian:bookworm-slim}" \
             -t dmpc-prometheus:local deploy/offline > /dev/null
         tags+=(dmpc-prometheus:local)
+        if [[ $trainer == 1 ]]; then
+            wheels="${TORCH_WHEELS:-$(pip config get global.find-links 2>/dev/null || true)}"
+            context=()
+            if compgen -G "${wheels:-/nonexistent}/torch-2.13.0+cpu-*$(uname -m).whl" > /dev/null; then
+                context=(--build-context "torch_wheels=$wheels")
+                echo "images.sh: dmpc-trainer:local with torch from $wheels" >&2
+            fi
+            t0=$SECONDS
+            docker buildx build --load --progress=plain --platform "linux/$arch" --target trainer \
+                --build-arg "PYTHON_IMAGE=$base" "${context[@]}" "${secret[@]}" -t dmpc-trainer:local . \
+                > build/images-trainer.log 2>&1 \
+                || { tail -n 40 build/images-trainer.log >&2; echo "images.sh: dmpc-trainer:local failed (log build/images-trainer.log)" >&2; exit 1; }
+            echo "images.sh: dmpc-trainer:local in $((SECONDS - t0)) s" >&2
+            rm -f build/images-trainer.log
+            tags+=(dmpc-trainer:local)
+        fi
     fi
 done
 

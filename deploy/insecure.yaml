@@ -31,6 +31,9 @@ services:
   simulator:
     environment: *plain
     secrets: !reset []
+  codec-trainer:
+    environment: {<<: *plain, DMPC_CODEC_SIGNING_KEY: ""}
+    secrets: !reset []
   agent-0: {environment: *plain, secrets: !reset []}
   agent-1: {environment: *plain, secrets: !reset []}
   agent-2: {environment: *plain, secrets: !reset []}

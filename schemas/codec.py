@@ -118,6 +118,7 @@ MODELS = (CodecBundle, CodecVersion, PlanSample, TrainRequest)
 
 
 SIGNATURE_FILE = "manifest.sig"
+WEIGHTS_FILE = "weights.npz"  # a bundle's torch state dict as arrays (no pickle): the warm start of its next version
 
 
 def manifest_version(manifest: dict) -> int:

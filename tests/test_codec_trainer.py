@@ -102,9 +102,12 @@ def test_manifest_records_what_rebuilds_the_codec(tmp_path):
                {20: plans(8, 20)})
     assert m["constructor"]["name"] == "lstmp" and m["latent_size"] == 10 and m["horizon_range"] == [18, 25]
     assert m["data_fingerprint"] == "abc" and m["validation_loss"] == 0.5 and "onnxruntime" in m["versions"]
-    assert set(m["files"]) == {"encoder.onnx", "decoder.onnx"}
+    assert set(m["files"]) == {"encoder.onnx", "decoder.onnx", "weights.npz"}  # weights: a later warm start
     rebuilt = Codec(Arch(**json.loads((tmp_path / "lstmp" / "manifest.json").read_text())["constructor"]))
     assert rebuilt.arch == model.arch
+    with np.load(tmp_path / "lstmp" / "weights.npz", allow_pickle=False) as f:
+        rebuilt.load_state_dict({k: torch.from_numpy(f[k]) for k in f.files}, strict=True)
+    assert all(torch.equal(a, b) for a, b in zip(rebuilt.state_dict().values(), model.state_dict().values(), strict=True))
 
 
 def test_recording_one_short_scenario_and_its_fingerprint(tmp_path):

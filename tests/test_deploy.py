@@ -43,7 +43,7 @@ DASHBOARD = GRAFANA / "dashboards" / "dmpc.json"
 DOCKERFILE = ROOT / "Dockerfile"
 
 # Values for the variables compose.yaml requires, as a user's .env would set them.
-COMPOSE_ENV = {"DMPC_SWARM": "lab", "GRAFANA_ADMIN_PASSWORD": "test-only", "COMPOSE_PROFILES": "local"}
+COMPOSE_ENV = {"DMPC_SWARM": "lab", "GRAFANA_ADMIN_PASSWORD": "test-only", "COMPOSE_PROFILES": "local,trainer"}
 REQUIRED_VARS = {COMPOSE: {"DMPC_SWARM", "GRAFANA_ADMIN_PASSWORD"},
                  PI_COMPOSE: {"DMPC_AGENT_ID", "DMPC_AGENTS", "DMPC_SWARM", "DMPC_ROUTER"}}
 ENV_EXAMPLES = {COMPOSE: ROOT / ".env.example", PI_COMPOSE: ROOT / "deploy" / "pi" / "agent.env.example"}
@@ -54,6 +54,7 @@ SERVICE_CONFIG = {
     "simulator": "services.simulator.config",
     "metrics": "services.metrics.config",
     "codec-server": "services.codec_server.config",
+    "codec-trainer": "services.codec_trainer.config",
 }
 # `dmpc <subcommand>` with an argparse parser of its own (module with `parser()`).
 TOOL_PARSERS = {"router": "services.router", "health": "services.health", "dashboard": "services.dashboard"}
@@ -72,13 +73,16 @@ AGENT_METRICS = {
 }
 SWARM_METRICS = {"dmpc_swarm_info_received_ratio": "gauge", "dmpc_swarm_value_function": "gauge",
                  "dmpc_swarm_time_step": "gauge", "dmpc_swarm_agents_alive": "gauge", "dmpc_swarm_agent_up": "gauge"}
+TRAINER_METRICS = {"dmpc_trainer_sequences_recorded_total": "counter", "dmpc_trainer_validation_loss": "gauge",
+                   "dmpc_trainer_training_loss": "gauge", "dmpc_trainer_published_version": "gauge",
+                   "dmpc_trainer_bundles_rejected_total": "counter"}
 METRIC_LABELS = {"swarm", "codec", "agent", "peer", "outcome", "le", "instance", "job", "fleet", "key", "reason", "source",
                  "codec_version", "result", "command"}
 
 
 def _series_names() -> set[str]:
     names = set()
-    for name, kind in {**AGENT_METRICS, **SWARM_METRICS}.items():
+    for name, kind in {**AGENT_METRICS, **SWARM_METRICS, **TRAINER_METRICS}.items():
         names.add(name)
         if kind == "histogram":
             names |= {f"{name}_bucket", f"{name}_sum", f"{name}_count"}
@@ -515,7 +519,7 @@ def _exported_metrics() -> dict[str, tuple[str, set[str]]]:
 
 def test_every_metric_has_swarm_and_codec_labels_and_the_dashboard_uses_only_exported_ones():
     exported = _exported_metrics()
-    for name, kind in {**AGENT_METRICS, **SWARM_METRICS}.items():
+    for name, kind in {**AGENT_METRICS, **SWARM_METRICS, **TRAINER_METRICS}.items():
         assert name in exported, f"{name} is not exported by any service"
         assert exported[name][0] == kind, f"{name}: {exported[name][0]}, expected {kind}"
     for name, (_, labels) in exported.items():
@@ -557,6 +561,8 @@ def test_dashboard_shows_what_the_issue_asks():
     assert re.search(r"rate\(dmpc_plan_bytes_total", text)
     assert "dmpc_plans_republished_total" in text
     assert re.search(r"sum by \([^)]*outcome[^)]*\) \(rate\(dmpc_plans_received_total", text)
+    for name in ("dmpc_trainer_sequences_recorded_total", "dmpc_trainer_validation_loss", "dmpc_trainer_published_version"):
+        assert name in text, f"the codec trainer's {name}"
     (value_panel,) = [p for p in _panels(dashboard) if any("dmpc_value_function{" in t.get("expr", "")
                                                             for t in p.get("targets", []))]
     scale = value_panel["fieldConfig"]["defaults"]["custom"]["scaleDistribution"]
@@ -691,7 +697,7 @@ def test_runtime_image_has_no_torch_no_compiler_and_runs_as_a_user():
 def test_dockerfile_builds_for_amd64_and_arm64():
     text = DOCKERFILE.read_text()
     bases = {s["from"] for s in _stages().values()} - set(_stages())
-    assert bases == {"${PYTHON_IMAGE}"}
+    assert bases == {"${PYTHON_IMAGE}", "scratch"}  # scratch: the empty torch_wheels stage (a build context)
     assert re.search(r"ARG PYTHON_IMAGE=python:3\.11-slim-bookworm\n", text)  # official multi-arch image
     code = "\n".join(line for line in text.splitlines() if not line.lstrip().startswith("#"))
     assert not re.search(r"amd64|arm64|aarch64|x86_64|--platform", code), "no architecture-specific steps"

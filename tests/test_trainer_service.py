@@ -141,8 +141,8 @@ def signing_keys(tmp_path: Path) -> tuple[Path, bytes]:
 
 @pytest.fixture(scope="module")
 def published(recorded, tmp_path_factory) -> dict:
-    """Returns what a trainer published after a TrainRequest on the samples of two runs (signed, from the shipped
-    shred: ONNX only, so from scratch), with its metrics."""
+    """Returns what a trainer published after a TrainRequest from scratch on the samples of two runs (signed, with
+    the shipped shred as its parent), with its metrics."""
     tmp = tmp_path_factory.mktemp("published")
     swarm = "trainer-publish"
     key_file, public_key = signing_keys(tmp)
@@ -150,7 +150,7 @@ def published(recorded, tmp_path_factory) -> dict:
         uploads = collect_uploads(session, swarm)
         sent = send_samples(session, swarm, recorded[:2])
         assert wait_for(lambda: metric("dmpc_trainer_sequences_recorded_total", swarm, source="sample") == sent)
-        session.put(keys.train_key(swarm), wire.encode(TrainRequest(codec="shred")))
+        session.put(keys.train_key(swarm), wire.encode(TrainRequest(codec="shred", from_scratch=True)))
         assert wait_for(lambda: uploads, 60.0), "no bundle on codec-upload/shred"
         names = ("dmpc_trainer_validation_loss", "dmpc_trainer_training_loss", "dmpc_trainer_versions_published_total",
                  "dmpc_trainer_training_seconds_count", "dmpc_trainer_published_version")
@@ -167,7 +167,11 @@ def test_a_train_request_publishes_version_2_that_decodes_finite_plans(published
     assert m["version"] == 2 and published["uploads"] == 1
     assert m["parent"] == {"version": 1, "sha256": hashlib.sha256(shipped.encode()).hexdigest()}
     assert m["constructor"] == json.loads(shipped)["constructor"]  # the parent's architecture, trained from scratch
-    assert m["training"]["warm_start"] is False and m["training"]["live"] is True
+    assert m["training"]["warm_start"] is False and m["training"]["from_scratch_requested"] is True
+    assert m["training"]["live"] is True and m["training"]["parent_source"] == "local"
+    split = m["training"]["validation_split"]  # whole runs: one of the two runs validates
+    assert split["by"] == "run" and split["runs"] == 2 and split["validation_runs"] in (["r0"], ["r1"])
+    assert m["training"]["val_sequences"] == {"20": split["validation_plans"]}
     assert (m["training"]["trigger"], m["training"]["run_stops"]) == ("request", 0)
     prov = m["provenance"]
     assert prov["sequences"] == published["sent"] == sum(len(r) for r in recorded[:2])
@@ -182,6 +186,13 @@ def test_a_train_request_publishes_version_2_that_decodes_finite_plans(published
     plans = recorded[2][:16]  # a run it never saw
     rebuilt = codec.decode(codec.encode(plans), 20)
     assert rebuilt.shape == plans.shape and np.isfinite(rebuilt).all()
+    # the zero anchor: the zero plan comes back as zero (float32 rounding), the shipped version 1's does not
+    anchor = m["training"]["zero_anchor"]
+    assert anchor["applied"] is True and anchor["zero_plan_rms_before"] > 1e-4
+    zero = np.zeros((1, 20, 2))
+    assert np.abs(codec.decode(codec.encode(zero), 20)).max() < 1e-5
+    shipped_codec = make_codec("shred")
+    assert np.abs(shipped_codec.decode(shipped_codec.encode(zero), 20)).max() > 1e-3
 
     got = published["metrics"]
     assert math.isfinite(m["validation_loss"]) and got["dmpc_trainer_validation_loss"] == pytest.approx(m["validation_loss"])
@@ -232,6 +243,7 @@ def test_runs_trigger_a_warm_start_from_the_served_version_numbered_after_the_an
     assert m["parent"]["sha256"] == hashlib.sha256((published["folder"] / "manifest.json").read_bytes()).hexdigest()
     t = m["training"]
     assert t["warm_start"] is True and t["parent_source"] == "codec-server"
+    assert t["validation_split"]["by"] == "plan"  # one run recorded: nothing to hold out whole
     assert (t["trigger"], t["run_stops"]) == ("runs", 2)  # not after the first stop (nor its repetition)
     # warm: it starts where its parent ended, on the parent's own measure of these plans
     assert t["initial_validation_loss"] == pytest.approx(t["parent_validation_loss"], rel=1e-3)
@@ -412,4 +424,5 @@ def test_the_codec_server_stores_each_version_and_the_next_one_grows_from_it(rec
     assert [a.version for a in announced] == [2, 3]
     stored = {v: json.loads((tmp_path / "versions" / "shred" / str(v) / "manifest.json").read_text()) for v in (2, 3)}
     assert stored[3]["parent"] == {"version": 2, "sha256": announced[0].sha256}  # grown from the stored version 2
-    assert stored[3]["training"]["warm_start"] is True and stored[2]["training"]["warm_start"] is False
+    assert stored[2]["parent"]["version"] == 1  # the shipped SHRED, whose weights.npz is recovered from its ONNX
+    assert stored[2]["training"]["warm_start"] is True and stored[3]["training"]["warm_start"] is True

@@ -11,7 +11,9 @@
    Checked from outside: every container with a health check
    became healthy; the run record in the `runs` volume has every step of every agent; Prometheus has
    `dmpc_info_received_ratio` for all 4 agents; every query of every dashboard panel returns a series.
-3. `docker compose stop agent-2`: the DmpcAgentDown alert fires for agent 2.
+3. `docker compose stop agent-2`: the DmpcAgentDown alert fires for agent 2. The live codec trainer
+   (profile trainer, image dmpc-trainer:local) learned from the plans the agents sampled: the codec
+   server stores its signed version 2, and Prometheus has the trainer's metrics.
 4. The Pi path, emulated: agent-3 runs the arm64 image (qemu-user) beside three amd64 agents in a
    sync run; its plans are counted in the record, and its compute time per iteration is reported.
 5. `docker compose down -v` leaves no container, network or volume of the project.
@@ -20,7 +22,7 @@
    on this machine with them (a `dmpc router` with the swarm's router.json5), stop.
 
 Progress goes to stderr; the last stdout line is one JSON object (images, healthy, agents, steps,
-info_received, panels_with_data, panels, alert, arm64, fleet, seconds). Exit 1 with the reason when a
+info_received, panels_with_data, panels, alert, trainer, arm64, fleet, seconds). Exit 1 with the reason when a
 check fails; the containers' last log lines are printed and everything is taken down either way.
 """
 
@@ -45,7 +47,8 @@ from services.environment import configure_core
 REPO = Path(__file__).resolve().parent.parent
 PROJECT = "dmpc-e2e"
 AGENTS = 4
-HEALTHCHECKED = ["router", "codec-server", "metrics", "agent-0", "agent-1", "agent-2", "agent-3", "simulator", "prometheus"]
+HEALTHCHECKED = ["router", "codec-server", "metrics", "codec-trainer", "agent-0", "agent-1", "agent-2", "agent-3",
+                 "simulator", "prometheus"]
 
 
 class E2EError(Exception):
@@ -169,9 +172,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     started = time.monotonic()
     result: dict = {}
-    env = {"DMPC_SWARM": "e2e", "GRAFANA_ADMIN_PASSWORD": "unused-offline", "COMPOSE_PROFILES": "local",
+    # The live codec trainer runs too (profile trainer): the agents sample one plan in 2 for it, and after the run
+    # it trains 3 epochs and publishes version 2 (no loss-ratio check: this checks the path, not the model).
+    env = {"DMPC_SWARM": "e2e", "GRAFANA_ADMIN_PASSWORD": "unused-offline", "COMPOSE_PROFILES": "local,trainer",
            "DMPC_AGENTS": str(AGENTS), "DMPC_CODEC": args.codec, "DMPC_TIMING": "realtime", "DMPC_ITERATIONS": "3",
-           "DMPC_DURATION_S": str(args.duration_s), "DMPC_RUNS": "1", "DMPC_IMAGE": "dmpc-agent:local"}
+           "DMPC_DURATION_S": str(args.duration_s), "DMPC_RUNS": "1", "DMPC_IMAGE": "dmpc-agent:local",
+           "DMPC_TRAINER_IMAGE": "dmpc-trainer:local", "DMPC_SAMPLE_EVERY": "2", "DMPC_TRAINER_CODEC": args.codec,
+           "DMPC_TRAIN_EVERY": "1", "DMPC_TRAINER_EPOCHS": "3", "DMPC_MAX_LOSS_RATIO": "0"}
     secrets_dir = Path(tempfile.mkdtemp(prefix="dmpc-e2e-secrets-")) / "secrets"
     env["DMPC_SECRETS"] = str(secrets_dir)
     compose = Compose(env)
@@ -185,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_build:
             log("building the images (deploy/images.sh)")
             arches = "amd64" if args.skip_arm64 else "amd64,arm64"
-            out = subprocess.run(["deploy/images.sh", "--arch", arches], cwd=REPO, text=True, capture_output=True,
+            out = subprocess.run(["deploy/images.sh", "--arch", arches, "--trainer"], cwd=REPO, text=True, capture_output=True,
                                  timeout=3600)
             if out.returncode != 0:
                 raise E2EError(f"deploy/images.sh failed: {out.stderr[-3000:]}")
@@ -230,6 +237,10 @@ def main(argv: list[str] | None = None) -> int:
 
         series = wait("dmpc_info_received_ratio of every agent in Prometheus", all_agents_scraped, 60)
         result["prometheus_info_received"] = {s["metric"]["agent"]: float(s["value"][1]) for s in series}
+        # The trainer trains after the run; its panels have data once it has published.
+        result["trainer"] = trainer_phase(compose, prometheus, args.codec)
+        log(f"codec trainer: {args.codec}@{result['trainer']['version']} published from "
+            f"{result['trainer']['sequences']} sampled plans, stored by the codec server (signature checked)")
         dashboard = json.loads(DASHBOARD.read_text())
         panels = wait("every dashboard panel to have data",
                       lambda: (lambda r: r if r["panels_with_data"] == r["panels"] and not r["errors"] else None)(
@@ -277,6 +288,32 @@ def main(argv: list[str] | None = None) -> int:
     result["seconds"] = round(time.monotonic() - started)
     print(json.dumps(result))
     return 0
+
+
+def trainer_phase(compose: Compose, prometheus: str, codec: str) -> dict:
+    """Returns what the live codec trainer did with the run's sampled plans, read from outside: the version the
+    codec server stored (its store checks the swarm's signature) and the trainer's metrics in Prometheus."""
+    def stored():
+        out = compose("exec", "-T", "codec-server", "dmpc", "codecs", "--json", "--models", "/var/lib/dmpc/models",
+                      "--versions", "/var/lib/dmpc/codec-versions", check=False)
+        try:
+            listed = {c["name"]: c for c in json.loads(out)}
+        except (json.JSONDecodeError, TypeError, KeyError):
+            return None
+        return listed.get(codec) if listed.get(codec, {}).get("latest", 1) >= 2 else None
+
+    listed = wait(f"the codec server to store {codec}@2 from the trainer", stored, 240, every_s=5)
+    value = {}
+    for name in ("dmpc_trainer_versions_published_total", "dmpc_trainer_sequences_recorded_total",
+                 "dmpc_trainer_validation_loss", "dmpc_trainer_training_seconds_sum"):
+        series = wait(f"{name} in Prometheus", lambda n=name: prometheus_query(prometheus, f'sum({n}{{swarm="e2e"}})'), 60)
+        value[name] = float(series[0]["value"][1])
+    if value["dmpc_trainer_versions_published_total"] < 1:
+        raise E2EError(f"the trainer's metrics say it published nothing: {value}")
+    return {"version": listed["latest"], "versions": listed["versions"],
+            "sequences": int(value["dmpc_trainer_sequences_recorded_total"]),
+            "validation_loss": value["dmpc_trainer_validation_loss"],
+            "training_seconds": round(value["dmpc_trainer_training_seconds_sum"], 1)}
 
 
 def router_refuses(compose: Compose, secrets_dir: Path) -> list[str]:

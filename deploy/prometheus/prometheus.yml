@@ -37,6 +37,15 @@ scrape_configs:
     static_configs:
       - targets: ["simulator:9100"]
 
+  # The live codec trainer (compose profile `trainer`): sequences recorded, losses, versions published.
+  # Found by DNS, so without the profile there is no target (and no DmpcTargetDown).
+  - job_name: dmpc-codec-trainer
+    dns_sd_configs:
+      - names: [codec-trainer]
+        type: A
+        port: 9100
+        refresh_interval: 15s
+
   - job_name: prometheus
     static_configs:
       - targets: ["127.0.0.1:9090"]

@@ -113,7 +113,7 @@ class CodecTrainerConfig(ConnectionSettings):
     patience: int = Field(5, ge=1, description="early stopping: epochs without a better validation loss")
     batch: int = Field(256, ge=1, description="sequences per gradient step")
     lr: float = Field(1e-3, gt=0, le=1.0, description="Adam learning rate")
-    seed: int = Field(0, ge=0, description="seed of the 90/10 split and the initial weights")
+    seed: int = Field(0, ge=0, description="seed of the validation split (whole runs) and the initial weights")
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads while training")
     models: Path | None = Field(None, description="local codec bundles, the parent when the codec server does not "
                                 "answer (default: the shipped models/)")
@@ -122,6 +122,8 @@ class CodecTrainerConfig(ConnectionSettings):
     codec_signing_key: Path | None = Field(None, description="the swarm's codec-signing.key (dmpc secure init): sign "
                                            "every published manifest (manifest.sig)")
     keep_bundles: int = Field(3, ge=1, description="published bundles kept under <data>/bundles")
+    zero_anchor: bool = Field(True, description="shift SHRED's and AE's last decoder bias after training so that the "
+                              "zero plan is rebuilt as zero (the plans near the goal); ignored for the LSTM decoders")
     max_loss_ratio: float = Field(0.0, ge=0, description="do not publish a version whose validation loss exceeds this "
                                   "multiple of its parent's on the same plans (0: no such check)")
 
@@ -137,6 +139,4 @@ class CodecTrainerConfig(ConnectionSettings):
         if self.max_data_bytes < 2 * self.shard_bytes:
             raise ValueError(f"max_data_bytes ({self.max_data_bytes}) must hold two shards of shard_bytes "
                              f"({self.shard_bytes})")
-        if self.codec_signing_key is not None and not self.codec_signing_key.is_file():
-            raise ValueError(f"codec_signing_key {self.codec_signing_key}: no such file")
         return self

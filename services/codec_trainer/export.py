@@ -45,6 +45,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from dmpc.onnx_codec import session
+from schemas.codec import WEIGHTS_FILE
 from services.codec_trainer.models import FIXED_HORIZON, LATENT, Codec
 
 OPSET = 17
@@ -447,8 +448,16 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
         "files": {f: {"sha256": sha256(out_dir / f), "bytes": (out_dir / f).stat().st_size}
                   for f in ("encoder.onnx", *decoders)},
     }
+    write_weights(model, out_dir, manifest)
     (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def write_weights(model: Codec, out_dir: Path, manifest: dict) -> None:
+    """Writes the model's state dict to out_dir/weights.npz and lists the file in manifest["files"]."""
+    path = out_dir / WEIGHTS_FILE
+    np.savez(path, **{k: v.detach().cpu().numpy() for k, v in model.state_dict().items()})
+    manifest["files"][WEIGHTS_FILE] = {"sha256": sha256(path), "bytes": path.stat().st_size}
 
 
 def export_pca(train_plans: np.ndarray, out_dir: Path, info: dict, components: int = 10) -> dict:

@@ -3,6 +3,7 @@
     dmpc train build --quick --out build/models-quick     # record, train, export, parity: about a minute
     dmpc train build --out models                         # the shipped codecs (about an hour on 2 cores)
     dmpc train export --out models                        # re-export ONNX from the last build's checkpoints
+    dmpc train weights --models models                    # weights.npz of shipped SHRED and AE, read from their ONNX
     dmpc codecs --json                                    # what is installed
     dmpc codec-server --swarm lab --listen tcp/0.0.0.0:7448
 
@@ -146,7 +147,7 @@ def _build_config(args) -> BuildConfig:
 
 
 def train_cli(argv: list[str]) -> int:
-    """Returns the exit code of `dmpc train build|export|record`."""
+    """Returns the exit code of `dmpc train build|export|weights|record`."""
     p = _Parser(prog="dmpc train", description="record data, train and export codecs")
     sub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
     for action, text in (("build", "the whole pipeline"), ("export", "re-export ONNX from checkpoints")):
@@ -163,11 +164,16 @@ def train_cli(argv: list[str]) -> int:
         s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
         s.add_argument("--signing-key", type=Path, default=None,
                        help="codec-signing.key of `dmpc secure init`: sign every exported bundle (manifest.sig)")
+    w = sub.add_parser("weights", help="write weights.npz (a live version's warm start) read back from the ONNX graphs")
+    w.add_argument("--models", type=Path, default=Path("models"), help="folder of codec bundles (default models)")
+    w.add_argument("--codecs", default="shred,ae", help="comma-separated; only SHRED and AE can be recovered")
     r = sub.add_parser("record", help="only record the training data")
     r.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main)
     r.add_argument("--out", default="build/codec_trainer/plans.npz")
     try:
         args = p.parse_args(argv)
+        if args.action == "weights":
+            return _weights(args.models, args.codecs.split(","))
         if args.action == "record":
             from services.codec_trainer.record import record
 
@@ -200,6 +206,24 @@ def train_cli(argv: list[str]) -> int:
         signed = sign_bundles(config.out, args.signing_key.read_bytes())
         print(f"dmpc train: signed {', '.join(signed)} in {config.out}", file=sys.stderr)
     return 0
+
+
+def _weights(models: Path, names: list[str]) -> int:
+    from dmpc.onnx_codec import CodecError
+    from services.codec_trainer.recover import recover_into
+
+    failed = 0
+    for name in names:
+        try:
+            manifest = recover_into(models / name)
+        except (CodecError, OSError, ValueError) as err:
+            print(f"dmpc train weights: {name}: {str(err).splitlines()[0]}", file=sys.stderr)
+            failed += 1
+            continue
+        print(f"dmpc train weights: {models / name / 'weights.npz'} "
+              f"({manifest['files']['weights.npz']['bytes']} bytes; exports to the shipped graphs bit for bit)",
+              file=sys.stderr)
+    return 2 if failed else 0
 
 
 def codecs_cli(argv: list[str]) -> int:

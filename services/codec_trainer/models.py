@@ -199,3 +199,21 @@ if __name__ == "__main__":
         x = torch.rand(3, 20, 2) * 2 - 1
         print(f"{codec_name:10s} params={sum(p.numel() for p in model.parameters()):5d} "
               f"latent={tuple(model.encode(x).shape)} plan={tuple(model(x).shape)}")
+
+
+def anchor_zero(model: Codec) -> float:
+    """Returns the RMS of the zero plan's reconstruction (normalised) before shifting the fixed-horizon decoder's
+    last bias by it, so that the zero plan is rebuilt as zero (up to float32 rounding).
+
+    Near the goal the plans shrink to zero, and a decoder that rebuilds the zero plan with a fixed error keeps the
+    received plans that far off however small the sent ones are. Only SHRED and AE: their decoder ends in a linear
+    layer, so the shift is exact and the graph stays the same; a recurrent decoder feeds its outputs back.
+    """
+    if model.arch.name not in FIXED_HORIZON:
+        raise ValueError(f"{model.arch.name}: the zero anchor needs a fixed-horizon decoder (shred, ae)")
+    last = [m for m in model.dec_fnn if isinstance(m, nn.Linear)][-1]
+    zero = torch.zeros(1, model.arch.horizon, 2)
+    with torch.no_grad():
+        rebuilt = model.decode(model.encode(zero), model.arch.horizon).reshape(-1)
+        last.bias -= rebuilt
+    return float(rebuilt.pow(2).mean().sqrt())

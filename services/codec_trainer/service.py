@@ -54,6 +54,7 @@ from schemas import keys, wire
 from schemas.codec import (
     MAX_BUNDLE_BYTES,
     SIGNATURE_FILE,
+    WEIGHTS_FILE,
     BundleError,
     CodecVersion,
     PlanSample,
@@ -74,7 +75,7 @@ MAX_RUNS = 256  # runs remembered (started or stopped), oldest forgotten
 MAX_SEEN = 20_000  # (swarm, run, agent, t, p) of recent plans, to record each plan once (duplicates come within a step)
 MAX_LISTED_RUNS = 100  # run ids listed in a manifest's provenance (all are counted)
 PARITY_SEQUENCES = 256  # held-out plans per horizon for the ONNX parity check
-WEIGHTS_FILE = "weights.npz"  # the torch state dict as arrays: the next version's warm start
+VAL_FRACTION = 0.1  # of the recorded plans, in whole runs, held out for the validation loss
 SHARD_PREFIX = "shard-"
 
 # Every metric has the labels `swarm` and `codec` (the trained codec's name).
@@ -94,6 +95,7 @@ PUBLISHED = Counter("dmpc_trainer_versions_published_total", "Codec versions put
 PUBLISHED_VERSION = Gauge("dmpc_trainer_published_version", "Version of the last published bundle", IDS)
 ANNOUNCED_VERSION = Gauge("dmpc_trainer_announced_version", "Latest version the codec server announced", IDS)
 REJECTED = Counter("dmpc_trainer_bundles_rejected_total", "Trained bundles not published, by reason", [*IDS, "reason"])
+REJECT_REASONS = ("nonfinite_loss", "nonfinite_weights", "parity", "unloadable", "worse_than_parent", "too_large")
 RUN_MESSAGES = Counter("dmpc_trainer_run_messages_total", "Run start and stop messages taken (once per run)",
                        [*IDS, "command"])
 INVALID = Counter("dmpc_trainer_invalid_messages_total", "Malformed messages dropped, by key", [*IDS, "key"])
@@ -103,6 +105,7 @@ class Rejected(Exception):
     """A trained bundle that must not be published; `reason` is its label in dmpc_trainer_bundles_rejected_total."""
 
     def __init__(self, reason: str, detail: str):
+        assert reason in REJECT_REASONS, reason
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
 
@@ -386,29 +389,66 @@ def parent_loss(parent: Parent | None, data, box_upper: list[float]) -> float | 
     return float(np.mean(np.concatenate([e.ravel() for e in errors]))) if errors else None
 
 
+def _by_horizon(records: list[Recorded]) -> dict[int, np.ndarray]:
+    plans: dict[int, list[np.ndarray]] = {}
+    for plan, prov in records:
+        plans.setdefault(prov.horizon, []).append(plan)
+    return {h: np.stack(v) for h, v in sorted(plans.items())}
+
+
+def split_by_run(records: list[Recorded], box_upper: np.ndarray, seed: int, val_fraction: float = VAL_FRACTION):
+    """Returns (Data, how it was split): whole runs held out for validation, at least val_fraction of the plans.
+
+    Plans of one run are near copies of each other (consecutive iterations, every agent), so a random split by plan
+    validates on the training set; with one run recorded there is nothing else, and the split says so.
+    """
+    from services.codec_trainer.train import Data, split_data
+
+    runs = sorted({(prov.swarm, prov.run) for _, prov in records})
+    if len(runs) < 2:
+        arrays = _by_horizon(records)
+        data = split_data(arrays, box_upper, sorted(arrays), {h: len(v) for h, v in arrays.items()}, seed)
+        return data, {"by": "plan", "why": "one run recorded", "val_fraction": 0.1}
+    sizes = {run: 0 for run in runs}
+    for _, prov in records:
+        sizes[(prov.swarm, prov.run)] += 1
+    held: set = set()
+    for k in np.random.default_rng(seed).permutation(len(runs))[:-1]:  # never every run
+        held.add(runs[k])
+        if sum(sizes[r] for r in held) >= val_fraction * len(records):
+            break
+    train = _by_horizon([r for r in records if (r[1].swarm, r[1].run) not in held])
+    val = _by_horizon([r for r in records if (r[1].swarm, r[1].run) in held])
+    for h in list(val):  # a horizon seen only in validation runs cannot be trained on
+        if h not in train:
+            del val[h]
+    for h in train:  # one training plan stands in for a horizon the validation runs lack (as split_data does)
+        val.setdefault(h, train[h][-1:])
+    data = Data({h: (v / box_upper).astype(np.float32) for h, v in train.items()},
+                {h: (v / box_upper).astype(np.float32) for h, v in val.items()})
+    return data, {"by": "run", "validation_runs": sorted(run for _, run in held)[:MAX_LISTED_RUNS],
+                  "validation_plans": sum(sizes[r] for r in held), "runs": len(runs)}
+
+
 def fit_new_version(config: CodecTrainerConfig, records: list[Recorded], parent: Parent | None, from_scratch: bool,
                     stop: Callable[[], bool], log) -> Trained:
     """Returns the model fitted on the recorded plans of the codec's horizons (warm from the parent's weights.npz when
     it has them); raises Skipped with too few plans, Stopped when the service stops."""
     import torch
 
-    from services.codec_trainer.models import Codec
+    from services.codec_trainer.models import FIXED_HORIZON, Codec, anchor_zero
     from services.codec_trainer.record import fingerprint
-    from services.codec_trainer.train import evaluate, split_data
+    from services.codec_trainer.train import evaluate
 
     arch, horizons = architecture(config.codec, parent.manifest if parent else None)
     lo, hi = horizons["min_horizon"], horizons["max_horizon"]
     chosen = [(plan, prov) for plan, prov in records if lo <= prov.horizon <= hi]
     if len(chosen) < config.min_sequences:
         raise Skipped(f"{len(chosen)} plans of H {lo}..{hi} recorded, --min-sequences is {config.min_sequences}")
-    plans: dict[int, list[np.ndarray]] = {}
-    for plan, prov in chosen:
-        plans.setdefault(prov.horizon, []).append(plan)
-    arrays = {h: np.stack(v) for h, v in sorted(plans.items())}  # (S, H, 2) physical units
+    arrays = _by_horizon(chosen)  # (S, H, 2) physical units
     box_upper = [float(x) for x in ((parent.manifest if parent else {}).get("normalisation", {})
                                     .get("divide_by", InputBox().upper))]
-    data = split_data(arrays, np.asarray(box_upper, np.float32), sorted(arrays), {h: len(v) for h, v in arrays.items()},
-                      config.seed)
+    data, split = split_by_run(chosen, np.asarray(box_upper, np.float32), config.seed)
     torch.set_num_threads(config.torch_threads)
     torch.manual_seed(config.seed)
     model = Codec(arch)
@@ -416,6 +456,11 @@ def fit_new_version(config: CodecTrainerConfig, records: list[Recorded], parent:
     initial = evaluate(model, data.val)
     started = time.perf_counter()
     losses = fit_codec(model, data, config, stop, LogLines(log))
+    anchor = {"applied": False}
+    if config.zero_anchor and arch.name in FIXED_HORIZON and math.isfinite(losses["validation_loss"]):  # else refused
+        anchor = {"applied": True, "zero_plan_rms_before": anchor_zero(model),
+                  "validation_loss_before": losses["validation_loss"]}
+        losses = {**losses, "validation_loss": evaluate(model, data.val), "training_loss": evaluate(model, data.train)}
     provenance = provenance_summary([prov for _, prov in chosen])
     training = {"live": True, "warm_start": warm, "from_scratch_requested": from_scratch,
                 "parent_source": parent.source if parent else None, "initial_validation_loss": initial,
@@ -424,6 +469,7 @@ def fit_new_version(config: CodecTrainerConfig, records: list[Recorded], parent:
                 "train_seconds": config.train_seconds, "seed": config.seed,
                 "train_sequences": {str(h): len(v) for h, v in data.train.items()},
                 "val_sequences": {str(h): len(v) for h, v in data.val.items()},
+                "validation_split": split, "zero_anchor": anchor,
                 "seconds": round(time.perf_counter() - started, 2)}
     fp = fingerprint({f"h{h}": v for h, v in arrays.items()}, provenance)
     return Trained(model, data, losses, horizons, box_upper, provenance, fp, training)
@@ -434,12 +480,12 @@ def check_trained(trained: Trained, max_loss_ratio: float = 0.0) -> None:
     most that multiple of the parent's); raises Rejected otherwise."""
     import torch
 
+    bad = [k for k, v in trained.model.state_dict().items() if not bool(torch.isfinite(v).all())]
+    if bad:  # first: NaN weights also make the losses NaN
+        raise Rejected("nonfinite_weights", f"{len(bad)} tensors not finite ({', '.join(bad[:3])})")
     losses = {k: trained.losses.get(k) for k in ("validation_loss", "training_loss")}
     if not all(isinstance(v, float | int) and math.isfinite(v) for v in losses.values()):
         raise Rejected("nonfinite_loss", f"losses {losses}")
-    bad = [k for k, v in trained.model.state_dict().items() if not bool(torch.isfinite(v).all())]
-    if bad:
-        raise Rejected("nonfinite_weights", f"{len(bad)} tensors not finite ({', '.join(bad[:3])})")
     before = trained.training.get("parent_validation_loss")
     if max_loss_ratio and before is not None and losses["validation_loss"] > max_loss_ratio * before:
         raise Rejected("worse_than_parent", f"validation loss {losses['validation_loss']:.3e} > {max_loss_ratio:g} x "
@@ -451,7 +497,7 @@ def write_bundle(trained: Trained, folder: Path, version: int, parent: Parent | 
     """Returns the manifest of the bundle written to folder (ONNX with parity, weights.npz, version, parent, provenance,
     manifest.sig given the key) after loading and probing it; raises Rejected for a bad bundle."""
     from dmpc.onnx_codec import OnnxCodec
-    from services.codec_trainer.export import export, sha256
+    from services.codec_trainer.export import export
 
     held_out = {h: v[:PARITY_SEQUENCES] for h, v in trained.data.val.items()}
     info = {"horizons": sorted(trained.data.train), "box_upper": trained.box_upper,
@@ -462,9 +508,6 @@ def write_bundle(trained: Trained, folder: Path, version: int, parent: Parent | 
         manifest = export(trained.model, folder, info, held_out, **trained.horizons)
     except RuntimeError as err:  # onnxruntime differs from torch
         raise Rejected("parity", str(err)) from None
-    state = {k: v.detach().cpu().numpy() for k, v in trained.model.state_dict().items()}
-    np.savez(folder / WEIGHTS_FILE, **state)
-    manifest["files"][WEIGHTS_FILE] = {"sha256": sha256(folder / WEIGHTS_FILE), "bytes": (folder / WEIGHTS_FILE).stat().st_size}
     manifest["version"] = version
     manifest["parent"] = {"version": parent.version, "sha256": parent.sha256} if parent else None
     manifest["provenance"] = trained.provenance
@@ -493,6 +536,8 @@ class TrainerNode(Node):
         self.config, self.log = config, log
         self.stopping = stop or threading.Event()
         self.ids = (config.swarm, config.codec)
+        for reason in REJECT_REASONS:  # every reason at 0 from the start: Prometheus sees the refusals that did not happen
+            REJECTED.labels(*self.ids, reason)
         self.plan_bound = BOX_SLACK * InputBox().upper  # (2,)
         self.signing_key = config.codec_signing_key.read_bytes() if config.codec_signing_key else None
         self.dataset = Dataset(config.data, config.max_sequences, config.max_data_bytes, config.shard_bytes)
@@ -726,7 +771,9 @@ class TrainerNode(Node):
 
 def main(config: CodecTrainerConfig, stop: threading.Event | None = None) -> int:
     """Runs the codec trainer until `stop` is set, SIGTERM or Ctrl-C; returns the exit code."""
-    if config.codec_signing_key is not None:
+    if config.codec_signing_key is not None:  # checked here, not in the settings: compose files name it in advance
+        if not config.codec_signing_key.is_file():
+            raise SettingsError(f"dmpc codec-trainer: --codec-signing-key {config.codec_signing_key}: no such file")
         try:
             sign_manifest("probe", config.codec_signing_key.read_bytes())
         except (BundleError, ValueError, TypeError, OSError) as err:
