@@ -1,4 +1,5 @@
-"""Seeded formation tasks: the paper's test distribution (section 5) and training one (section 4).
+"""Seeded formation tasks: the paper's test distribution (section 5), its parallel-parking tasks (section 6) and its
+training distribution (section 4).
 
     python -c "from dmpc.scenarios import test_scenario; print(test_scenario(4, seed=0))"
 """
@@ -47,6 +48,39 @@ def test_scenario(agents: int, seed: int, half_width_m: float = 20.0, spacing_m:
     form = line_formation(agents, spacing_m)
     start, goal = _pose(rng, half_width_m), _pose(rng, half_width_m)
     return Scenario(formation_at(start, form), goal, form)
+
+
+def parking_scenario(agents: int, seed: int, half_width_m: float = 20.0, spacing_m: float = 1.0,
+                     lateral_m: tuple[float, float] = (1.5, 3.0), along_m: tuple[float, float] = (-1.0, 1.0)) -> Scenario:
+    """A parallel-parking task (the paper's embedded experiments): the column of robots, one behind the other along
+    their common heading, parks side by side into the row of slots beside it.
+
+    The paper shows such a task (its four-robot figure) but does not define it; our choices: the start centre
+    uniform in [-w, w)^2 x [-pi, pi), the formation line along the heading (as in test_scenario), the goal
+    centre shifted sideways by a uniform [1.5, 3) m to a random side and along the heading by a uniform [-1, 1) m,
+    and the goal heading that of the start: each robot ends parallel to where it stood, one slot per robot, the
+    slots as far apart as the robots in the formation. A sideways shift is what a unicycle cannot drive directly.
+    """
+    rng = np.random.default_rng([2_000_003, agents, seed])
+    form = line_formation(agents, spacing_m)
+    start = _pose(rng, half_width_m)
+    side = rng.choice([-1.0, 1.0]) * rng.uniform(*lateral_m)
+    along = rng.uniform(*along_m)
+    c, s = np.cos(start[2]), np.sin(start[2])
+    goal = np.array([start[0] + c * along - s * side, start[1] + s * along + c * side, start[2]])
+    return Scenario(formation_at(start, form), goal, form)
+
+
+FAMILIES = ("random", "parking")  # random: the paper's test distribution (section 5); parking: its embedded tasks
+
+
+def make_scenario(family: str, agents: int, seed: int, half_width_m: float = 20.0) -> Scenario:
+    """Returns scenario `seed` of a family (FAMILIES); raises ValueError for an unknown one."""
+    if family == "random":
+        return test_scenario(agents, seed, half_width_m)
+    if family == "parking":
+        return parking_scenario(agents, seed, half_width_m)
+    raise ValueError(f"unknown scenario family {family!r}; choose from {', '.join(FAMILIES)}")
 
 
 def training_scenario(seed: int, agents: int = 2, half_width_m: float = 10.0) -> Scenario:

@@ -83,6 +83,8 @@ def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration-s", type=float, default=200.0, help="simulated time T_end in seconds")
     p.add_argument("--codec", default="none", help="codec name (see `dmpc codecs`)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed")
+    p.add_argument("--family", default="random", choices=["random", "parking"],
+                   help="scenario family: random (the paper's test tasks) or parking (its parallel-parking tasks)")
     p.add_argument("--plant", default="kinematic", choices=["kinematic", "dynamic"],
                    help="kinematic: the controller's own model; dynamic: wheel-speed limits and actuator lag")
     p.add_argument("--channel", default="ideal", help="ideal | medium[:rate=BIT_S,overhead=S,loss=P,jitter=S,queue=S]")

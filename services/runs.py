@@ -23,7 +23,7 @@ from dmpc.channel import parse_channel
 from dmpc.closed_loop import SimulationResult, simulate
 from dmpc.codec import CodecError, make_codec
 from dmpc.formation import DT_S
-from dmpc.scenarios import test_scenario
+from dmpc.scenarios import make_scenario
 from services.errors import UsageError
 
 TRAJECTORY_HEADER = ["step", "time", "agent", "x", "y", "theta", "v", "omega", "value"]
@@ -150,7 +150,7 @@ def validated(args: argparse.Namespace):
     policy = args.policy or getattr(codec, "default_policy", "sender-exact")
     solver = SolverConfig(iterations_per_step=args.iterations, direction=args.direction,
                           combination=args.combination, policy=policy)
-    return test_scenario(args.agents, args.seed), solver, codec, channel
+    return make_scenario(getattr(args, "family", "random"), args.agents, args.seed), solver, codec, channel
 
 
 def run_simulation(args: argparse.Namespace) -> dict:
@@ -160,8 +160,9 @@ def run_simulation(args: argparse.Namespace) -> dict:
     progress = Progress(f"simulate N={args.agents} {codec.name}", enabled=progress_wanted(args))
     result = simulate(scenario, args.horizon, args.duration_s, solver, codec, channel, args.plant,
                       plan_bytes=lambda _: size, on_step=progress)
-    summary = summary_dict(result, {"plan_bytes": size, "seed": args.seed, "plant": args.plant,
-                                    "channel": args.channel, "policy": solver.policy, "duration": args.duration_s})
+    summary = summary_dict(result, {"plan_bytes": size, "seed": args.seed, "family": getattr(args, "family", "random"),
+                                    "plant": args.plant, "channel": args.channel, "policy": solver.policy,
+                                    "duration": args.duration_s})
     if args.out:
         out = Path(args.out)
         write_run(out, result, summary)

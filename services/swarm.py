@@ -92,6 +92,7 @@ class SwarmOptions:
     duration_s: float = 10.0
     codec: str = "none"
     seed: int = 0
+    family: str = "random"  # scenario family (dmpc.scenarios.FAMILIES)
     plant: str = "kinematic"
     policy: str | None = None
     direction: str = "newton"
@@ -196,7 +197,8 @@ class Swarm:
                                        "--metrics-port", str(self.agent_ports[i]), *agent_flags])
         self._spawn("simulator", ["-m", "services.simulator", *self.connection("simulator"), "--agents", str(o.agents),
                                   "--horizon", str(o.horizon), "--iterations", str(o.iterations),
-                                  "--duration-s", str(o.duration_s), "--seed", str(o.seed), "--plant", o.plant,
+                                  "--duration-s", str(o.duration_s), "--seed", str(o.seed), "--family", o.family,
+                                  "--plant", o.plant,
                                   "--codec", o.codec, "--timing", o.mode, "--run-id", self.run_id,
                                   "--wait-for-metrics", "--runs", runs, "--metrics-port", "0",
                                   "--start-timeout-s", str(o.start_timeout_s)])
@@ -308,7 +310,8 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
     validated(args)  # the same checks as `dmpc simulate`: agents, horizon, codec loads and fits
     out = Path(args.out) if args.out else Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     return SwarmOptions(agents=args.agents, horizon=args.horizon, iterations=args.iterations,
-                        duration_s=args.duration_s, codec=args.codec, seed=args.seed, plant=args.plant,
+                        duration_s=args.duration_s, codec=args.codec, seed=args.seed, family=args.family,
+                        plant=args.plant,
                         policy=args.policy, direction=args.direction, combination=args.combination,
                         models=args.models, mode=args.timing, out=out, metrics=not args.no_metrics,
                         sync_timeout_s=args.sync_timeout_s, log_level=args.log_level,

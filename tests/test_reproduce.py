@@ -9,6 +9,7 @@ Table for H = 20), and on the constrained shared medium full plans collapse whil
 """
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -41,6 +42,14 @@ def test_scenarios_and_codecs_cap_the_runs():
     channel = jobs_for("table-channel", 1, None)
     assert {(j.agents, j.iterations) for j in channel} == {(8, 3), (4, 27), (8, 12), (8, 10)}
     assert all(j.channel == CHANNEL for j in channel)
+    assert all(j.family == "parking" for j in channel) and all(j.family == "random" for j in jobs)  # as in the paper
+
+
+def test_a_record_from_before_the_family_field_resumes_as_a_random_task():
+    job = jobs_for("table-h20", 1, ["none"])[0]
+    old = {k: v for k, v in asdict(job).items() if k != "family"}  # a runs.jsonl line written before families
+    assert Job.from_record({**old, "final_cost": 1.0}).key == job.key
+    assert Job.from_record({**asdict(job), "family": "parking"}).key != job.key
 
 
 def test_unknown_experiment_is_a_usage_error():

@@ -9,18 +9,21 @@ import json
 
 import pytest
 
+from dmpc.scenarios import parking_scenario
 from services.swarm import Swarm, SwarmOptions
 from services.swarm import cli as swarm_cli
 
 
 def test_two_runs_each_get_their_record_and_the_summary_lists_both(tmp_path):
-    options = SwarmOptions(agents=2, duration_s=5.0, runs=2, mode="sync", out=tmp_path / "s", metrics=False)
+    options = SwarmOptions(agents=2, duration_s=5.0, runs=2, mode="sync", out=tmp_path / "s", metrics=False,
+                           family="parking")
     with Swarm(options) as swarm:
         summary = swarm.wait(timeout_s=240)
     assert [r["run_id"] for r in summary["runs"]] == [f"{options.swarm}-0", f"{options.swarm}-1"]
     for k in range(2):  # the same scenario twice, sync timing: the same trajectory
         record = json.loads((tmp_path / "s" / f"{options.swarm}-{k}" / "summary.json").read_text())
         assert record["steps"] == 20 and record["codec_version_per_agent"] == [1, 1]
+        assert record["scenario"]["goal"] == parking_scenario(2, 0).goal.tolist()  # --family reaches the simulator
     assert summary["runs"][0]["final_cost"] == summary["runs"][1]["final_cost"]
 
 

@@ -19,7 +19,9 @@ class SimulatorConfig(ConnectionSettings):
     horizon: int = Field(20, ge=1, le=128, description="prediction horizon H (announced to the agents)")
     iterations: int = Field(3, ge=1, le=999, description="iterations per time step p_bar")
     duration_s: float = Field(200.0, gt=0, description="simulated time T_end in seconds")
-    seed: int = Field(0, ge=0, description="scenario seed (dmpc.scenarios.test_scenario)")
+    seed: int = Field(0, ge=0, description="scenario seed (dmpc.scenarios.make_scenario)")
+    family: Literal["random", "parking"] = Field("random", description="scenario family: random (the paper's test "
+                                                 "tasks) or parking (its parallel-parking tasks)")
     plant: Literal["kinematic", "dynamic"] = Field("kinematic", description="plant model")
     codec: str = Field("none", description="codec the agents must run (checked by them)")
     timing: Literal["sync", "realtime"] = Field("sync", description="barrier steps, or a tick every dt")

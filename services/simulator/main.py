@@ -28,7 +28,7 @@ import zenoh
 
 from dmpc.formation import DT_S
 from dmpc.plant import make_plant
-from dmpc.scenarios import test_scenario
+from dmpc.scenarios import make_scenario
 from schemas import keys, wire
 from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
 from services.node import MAX_QUEUED, Event, Node, Presence, Received
@@ -130,7 +130,7 @@ class SimulatorNode(Node):
         cfg = self.config
         if not self._wait_ready():
             return None
-        scenario = test_scenario(cfg.agents, cfg.seed)
+        scenario = make_scenario(cfg.family, cfg.agents, cfg.seed)
         steps = math.ceil(round(cfg.duration_s / DT_S, 9))
         start = RunControl(run_id=run_id, command="start", mode=cfg.timing, plant=cfg.plant,
                            scenario=ScenarioModel(initial=scenario.initial, goal=scenario.goal,

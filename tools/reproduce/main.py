@@ -3,7 +3,7 @@
     dmpc reproduce table-h20 --scenarios 5          # quick look
     dmpc reproduce all                              # the paper's scale, then docs/RESULTS.md
 
-NAME is table-h20 | table-horizons | cdf-y | table-channel | all. Runs that share everything but
+NAME is table-h20 | table-horizons | cdf-y | table-channel | figures | all. Runs that share everything but
 the scenario seed go through the batched engine together (dmpc.batch, up to BATCH_SCENARIOS at a
 time; each run equals its `dmpc simulate` run). Every finished batch's runs are appended to
 results/<NAME>/runs.jsonl at once, so a rerun continues where the last one stopped (a crash
@@ -84,15 +84,23 @@ class Job:
     iterations: int = 3
     channel: str = "ideal"
     half_width_m: float = 20.0
+    family: str = "random"  # dmpc.scenarios.FAMILIES
 
     @property
     def key(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
 
+    @property
+    def scenario(self):
+        from dmpc.scenarios import make_scenario
+
+        return make_scenario(self.family, self.agents, self.seed, half_width_m=self.half_width_m)
+
     @classmethod
     def from_record(cls, record: dict) -> Job:
-        """Returns the job a run record (a line of runs.jsonl) was made for."""
-        return cls(**{k: record[k] for k in cls.__dataclass_fields__})
+        """Returns the job a run record (a line of runs.jsonl) was made for (records older than a field get its
+        default)."""
+        return cls(**{k: record[k] for k in cls.__dataclass_fields__ if k in record})
 
 
 def _codecs(horizon: int) -> list[str]:
@@ -129,8 +137,8 @@ def jobs_for(name: str, scenarios: int | None, codecs: list[str] | None) -> list
         return jobs + [Job(name, c, n, h, s, 300.0, half_width_m=10.0) for h in HORIZONS for c in pick(h) if c in VARIABLE_H
                        for n in (2, 3, 4) for s in range(per_n)]
     if name == "table-channel":
-        return [Job(name, c, n, h, s, t, p, CHANNEL) for n, h, p, t, cs in CHANNEL_CASES for c in cs if c in pick(h)
-                for s in range(count(3))]
+        return [Job(name, c, n, h, s, t, p, CHANNEL, family="parking") for n, h, p, t, cs in CHANNEL_CASES for c in cs
+                if c in pick(h) for s in range(count(3))]
     raise UsageError(f"dmpc reproduce: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)} or all")
 
 
@@ -163,11 +171,10 @@ def run_job(job: Job) -> dict:
     """Returns the record of one closed-loop run, one scenario alone (`simulate`)."""
     from dmpc.channel import parse_channel
     from dmpc.closed_loop import simulate
-    from dmpc.scenarios import test_scenario
 
     codec, size, solver = _runtime(job)
-    res = simulate(test_scenario(job.agents, job.seed, half_width_m=job.half_width_m), job.horizon, job.duration_s, solver,
-                   codec, parse_channel(job.channel, seed=job.seed), plan_bytes=lambda _: size)
+    res = simulate(job.scenario, job.horizon, job.duration_s, solver, codec, parse_channel(job.channel, seed=job.seed),
+                   plan_bytes=lambda _: size)
     return _record(job, res, size)
 
 
@@ -176,7 +183,7 @@ BATCH_SCENARIOS = 50  # scenarios per batched run: enough to amortise the Python
 
 def _batch_key(job: Job) -> tuple:
     return (job.experiment, job.codec, job.agents, job.horizon, job.iterations, job.channel, job.duration_s,
-            job.half_width_m)
+            job.half_width_m, job.family)
 
 
 def _cost(batch: list[Job]) -> float:
@@ -201,13 +208,12 @@ def run_batch(jobs: list[Job]) -> list[dict]:
     """Returns the records of jobs sharing all but the seed, run in lockstep (in a worker process)."""
     from dmpc.batch import simulate_batch
     from dmpc.channel import parse_channel
-    from dmpc.scenarios import test_scenario
 
     first = jobs[0]
     if any(_batch_key(j) != _batch_key(first) for j in jobs):
         raise ValueError("run_batch: the jobs of a batch may differ in the seed only")
     codec, size, solver = _runtime(first)
-    scenarios = [test_scenario(j.agents, j.seed, half_width_m=j.half_width_m) for j in jobs]
+    scenarios = [j.scenario for j in jobs]
     channels = [parse_channel(j.channel, seed=j.seed) for j in jobs]
     results = simulate_batch(scenarios, first.horizon, first.duration_s, solver, codec, channels,
                              plan_bytes=lambda _: size)
@@ -496,7 +502,7 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc reproduce`."""
     ap = argparse.ArgumentParser(prog="dmpc reproduce", description=__doc__.splitlines()[0])
-    ap.add_argument("name", help=" | ".join((*EXPERIMENTS, "all")))
+    ap.add_argument("name", help=" | ".join((*EXPERIMENTS, "figures", "all")))
     ap.add_argument("--scenarios", type=int, default=None, help="cap on scenarios per table cell (default: the paper's)")
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
     ap.add_argument("--agents", type=int, nargs="+", default=None, help="only these formation sizes N")
