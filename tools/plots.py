@@ -15,6 +15,15 @@ import numpy as np
 from services.runs import read_run
 
 
+def draw_pose_arrows(ax, poses: np.ndarray, color, span_m: float, count: int = 25, **kw) -> None:
+    """Draws `count` orientation arrows along one robot's poses (T, 3), their opacity growing with time."""
+    steps = np.unique(np.linspace(0, len(poses) - 1, count).astype(int))
+    for k, t in enumerate(steps):
+        x, y, th = poses[t]
+        ax.arrow(x, y, 0.04 * span_m * np.cos(th), 0.04 * span_m * np.sin(th), width=0.004 * span_m, color=color,
+                 alpha=0.15 + 0.85 * k / max(len(steps) - 1, 1), length_includes_head=True, **kw)
+
+
 def plot_run(run_dir: str | Path) -> list[Path]:
     """Returns the paths of the PNGs drawn for the run folder."""
     import matplotlib
@@ -33,14 +42,10 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     goal_poses = desired_poses(goal, np.asarray(summary["scenario"]["formation"]))
     fig, (ax, axv) = plt.subplots(1, 2, figsize=(12, 5.5))
     colors = plt.cm.tab10(np.arange(n) % 10)
-    arrows = np.unique(np.linspace(0, steps - 1, 25).astype(int))
     span = max(np.ptp(xy[..., 0]), np.ptp(xy[..., 1]), 1.0)
     for i in range(n):
         ax.plot(xy[:, i, 0], xy[:, i, 1], color=colors[i], lw=1.5, label=f"robot {i}")
-        for k, t in enumerate(arrows):
-            x, y, th = xy[t, i]
-            ax.arrow(x, y, 0.04 * span * np.cos(th), 0.04 * span * np.sin(th), width=0.004 * span,
-                     color=colors[i], alpha=0.15 + 0.85 * k / max(len(arrows) - 1, 1), length_includes_head=True)
+        draw_pose_arrows(ax, xy[:, i], colors[i], span)
         ax.plot(*xy[0, i, :2], "o", color=colors[i], ms=6)
         ax.plot(*goal_poses[i, :2], "x", color="k", ms=9)
     ax.set_xlabel("x in m")

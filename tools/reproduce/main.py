@@ -359,17 +359,24 @@ def channel_figure(rows: list[list]):
     from tools.reproduce.figures import codec_style
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(max(9, 0.75 * len(rows)), 4.8))
+    fig, ax = plt.subplots(figsize=(max(9, 0.75 * len(rows)), 4.8), layout="constrained")
     ax.bar(range(len(rows)), [float(r[6]) for r in rows], color=[codec_style(r[0])["color"] for r in rows])
     ax.scatter(range(len(rows)), [float(r[7]) if r[7] != "" else np.nan for r in rows], color="k", marker="_", s=300)
-    ax.set_xticks(range(len(rows)), [f"{r[0]} N={r[1]} H={r[2]} p={r[3]}" for r in rows], fontsize=7, rotation=90)
+    ax.set_xticks(range(len(rows)), [r[0] for r in rows], fontsize=7)  # the codec under its bar, the case below
+    cases = {}
+    for k, r in enumerate(rows):
+        cases.setdefault((r[1], r[2], r[3]), []).append(k)
+    for (n, h, p), ks in cases.items():
+        ax.annotate(f"N={n}, H={h}, p_bar={p}", (np.mean(ks), 0), xytext=(0, -20), textcoords="offset points",
+                    xycoords=("data", "axes fraction"), ha="center", va="top", fontsize=8)
+        if ks[0]:
+            ax.axvline(ks[0] - 0.5, color="gray", lw=0.6, alpha=0.6)
     ax.set_ylabel("info received in %")
     ax.set_ylim(0, 135)  # room above 100 % for the legend
     codecs = list(dict.fromkeys(r[0] for r in rows))
     handles = [Patch(color=codec_style(c)["color"], label=c) for c in codecs]
     handles.append(Line2D([], [], color="k", marker="_", ls="", markersize=14, label="paper (Pis, Wi-Fi)"))
     ax.legend(handles=handles, loc="upper center", ncol=min(len(handles), 5), fontsize=7, frameon=False)
-    fig.tight_layout()
     return fig
 
 
@@ -415,7 +422,7 @@ def value_figure(name: str, rows: list[list]):
     from tools.reproduce.figures import codec_style
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.8))
+    fig, ax = plt.subplots(figsize=(8, 5.2), layout="constrained")
     xs = sorted({r[2] for r in rows if r[2] != "all"}) if name == "table-h20" else sorted({r[1] for r in rows})
     lows = []
     for c in sorted({r[0] for r in rows}):
@@ -435,11 +442,8 @@ def value_figure(name: str, rows: list[list]):
     ax.set_xticks(xs)
     ax.set_xlabel("N" if name == "table-h20" else "H")
     ax.set_ylabel("mean value function at T_end")
-    bottom, top = ax.get_ylim()
-    ax.set_ylim(bottom, top * 1e8)  # decades of room above the lines for the legend
-    ax.legend(loc="upper center", ncol=4, fontsize=7, frameon=False)
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
+    fig.legend(loc="outside lower center", ncol=6, fontsize=8, frameon=False)  # below the axes: the lines keep theirs
+    ax.grid(True, which="major", alpha=0.3)
     return fig
 
 

@@ -1,6 +1,12 @@
 """docs/RESULTS.md from the records of `dmpc reproduce all`: our tables beside the paper's, figures, findings.
 
     dmpc reproduce all --scenarios 10       # runs what is missing, then writes docs/RESULTS.md
+    dmpc reproduce figures                  # the paper's figures of single runs, into docs/RESULTS.md beside their tables
+
+`figures` runs the few closed loops the paper's figures of single runs need (FIGURE_RUNS, kept in
+results/figures/ so a rerun only redraws), draws them (tools.reproduce.figures) into docs/figures/paper/
+with the mean value over H, redraws the table figures from the tables in docs/RESULTS.md, and puts every
+figure into docs/RESULTS.md beside the table it belongs to (`all` does the same from its records).
 
 The findings are computed from the records (so they change when the numbers do); the discussion of
 why we differ states what is known about our set-up (training scale, solver, channel model) and
@@ -10,19 +16,23 @@ quotes the numbers it rests on from the records and the shipped manifests.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import platform
 import shutil
 import sys
 import time
 from collections import Counter
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from tools.reproduce import figures as paper
 from tools.reproduce import main as reproduce
 from tools.reproduce.main import (
     CHANNEL,
+    CHANNEL_CASES,
     HORIZONS,
     PAPER_CHANNEL,
     PAPER_H20,
@@ -151,6 +161,8 @@ def discussion(records: dict[str, list[dict]], models: Path, out_root: Path | No
                 "dominated by those runs; the max/min columns show the spread.")
     ch = records.get("table-channel", [])
     if ch:
+        full = {h: next((r["plan_bytes"] for r in ch if r["codec"] == "none" and r["horizon"] == h), 0) for h in (20, 25)}
+        learned = max((r["plan_bytes"] for r in ch if r["codec"] != "none"), default=0)
         none = [r for r in ch if r["codec"] == "none" and r["info_received"] < 0.5]
         if none:
             worst = min(none, key=lambda r: r["info_received"])
@@ -161,16 +173,28 @@ def discussion(records: dict[str, list[dict]], models: Path, out_root: Path | No
                 f"{worst['final_cost']:.1e}. The model delivers what misses its iteration in the next one, and an agent "
                 "keeps its last view of a peer's plan, so stale but exact plans still drive the team to the goal; the "
                 f"paper's Pis received {paper:.2f} % there. The paper's two N = 8 cases with nearly the same traffic (H = 20 / "
-                "p_bar = 12: 8 x 349 B x 12 = 33.5 kB per step; H = 25 / p_bar = 10: 8 x 429 B x 10 = 34.3 kB) received "
-                "0.02 % and 31 %, a difference the traffic alone does not explain (the CPU time per iteration on the Pis "
-                "is the likely other half); a channel model gives both about the same share.")
+                f"p_bar = 12: 8 x {full[20]} B x 12 = {8 * full[20] * 12 / 1000:.1f} kB per step; H = 25 / p_bar = 10: 8 x "
+                f"{full[25]} B x 10 = {8 * full[25] * 10 / 1000:.1f} kB) received 0.02 % and 31 %, a difference the traffic "
+                "alone does not explain (the CPU time per iteration on the Pis is the likely other half); a channel model "
+                "gives both about the same share.")
         paras.append(
             f"**The channel is a model, not the paper's Wi-Fi.** `table-channel` uses a shared medium ({CHANNEL}: rate in "
-            "bit/s, per-packet airtime overhead in s, loss probability, jitter), chosen so that full plans (349 bytes per "
-            "message) need more airtime per iteration than the iteration lasts at N = 4 / p_bar = 27 and N = 8 / p_bar = 12, "
-            "as on the paper's Wi-Fi, while 10-number latents (about 70 bytes) fit. Full communication then collapses as in "
-            "the paper; where our numbers differ in size, the model's rate and overhead decide it, not the Pis' CPUs. The "
-            "experiment on real processes below (network namespaces, tbf-shaped links) adds CPU time and TCP behaviour.")
+            f"bit/s, per-packet airtime overhead in s, loss probability, jitter), chosen so that full plans ({full[20]} bytes "
+            "per message) need more airtime per iteration than the iteration lasts at N = 4 / p_bar = 27 and N = 8 / p_bar = "
+            f"12, as on the paper's Wi-Fi, while 10-number latents (about {learned} bytes) fit. Full communication then "
+            "collapses as in the paper; where our numbers differ in size, the model's rate and overhead decide it, not the "
+            "Pis' CPUs. The experiment on real processes below (network namespaces, tbf-shaped links) adds CPU time and TCP "
+            "behaviour.")
+        if any(r.get("family") == "parking" for r in ch):
+            paras.append(
+                "**The channel table runs on parallel-parking tasks**, as the paper's embedded experiments did. The paper "
+                "shows one such task (its four-robot figure) but does not define the family; `dmpc.scenarios.parking_scenario` "
+                "(`--family parking` in `dmpc simulate` and `dmpc swarm`) is our choice: the robots stand in a column along "
+                "their common heading (the formation line, 1 m apart), the start centre uniform in [-20, 20)^2 x [-pi, pi), "
+                "and the goal is the same column shifted sideways by a uniform 1.5 to 3 m to a random side and by -1 to 1 m "
+                "along the heading, with the start's heading: each robot parks parallel to where it stood, in a row of "
+                "slots as far apart as the robots. A sideways shift is the manoeuvre a unicycle cannot drive directly. "
+                "Seed k of a case is parking task k with channel seed k.")
     if h20:
         workers = min(2, os.cpu_count() or 1)
         full_h = sum(full_scale_minutes(h20, workers).values()) / 60
@@ -261,7 +285,8 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
         lines.append(f"| {name} | {len(recs)} | {PAPER_SCALE.get(name, '')} | {secs:.0f} |")
     lines += ["", "## Findings", ""] + [f"- {f}" for f in findings(records)] + [""]
     for name, (_, table) in sections.items():
-        lines += [f"## {TITLES.get(name, name)}", "", _figure(out_root, docs, name), table.split("\n", 1)[1].strip(), ""]
+        lines += [f"## {TITLES.get(name, name)}", "", _figure(out_root, docs, name), *_paper_figures(name, docs),
+                  table.split("\n", 1)[1].strip(), ""]
         if name == "table-h20":
             lines += [f"T_end per N: {', '.join(f'{n}: {t:.0f} s' for n, t in T_END_S.items())}; H = 20, p_bar = 3; "
                       "mean/max/min over the runs of each cell; the `all` rows pool N as the paper's table does.", ""]
@@ -283,14 +308,253 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
 
 
 def cli(argv: list[str]) -> int:
-    """`dmpc reproduce NAME|all ...`: runs the experiments (tools.reproduce.main.run); `all` also writes docs/RESULTS.md."""
+    """`dmpc reproduce NAME|figures|all ...`: runs the experiments (tools.reproduce.main.run) or the figures' runs;
+    `all` does both and writes docs/RESULTS.md."""
     try:
         args = reproduce.parser().parse_args(argv)
     except SystemExit as err:
         return int(err.code or 0) and 2
+    if args.name == "figures":
+        make_figures(Path(args.out), Path(args.docs), args.workers)
+        insert_paper_figures(Path(args.docs))
+        return 0
     sections = reproduce.run(args)
     if args.name == "all":
+        make_figures(Path(args.out), Path(args.docs), args.workers, {n: recs for n, (recs, _) in sections.items()})
         command = "dmpc reproduce all" + (f" --scenarios {args.scenarios}" if args.scenarios else "")
         write(sections, command, Path(args.out), Path(args.docs))
         print(f"all: report in {args.docs}", file=sys.stderr)
     return 0
+
+
+# The paper's figures of single runs. Each names the closed loops it draws: the codecs on one task, N, H, p_bar,
+# T_end and channel, and repetitions (the channel's seeds 0..r-1 on the same task: the paper repeated its embedded
+# experiments and depicts the best repetition). The embedded ones are the cases of table-channel (CHANNEL_CASES).
+PAPER_CODECS = ("none", "ae", "shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh")
+
+
+@dataclass(frozen=True)
+class FigureRuns:
+    """The closed loops behind one figure of the paper: each codec on one task."""
+
+    name: str
+    codecs: tuple[str, ...]
+    agents: int
+    horizon: int
+    iterations: int
+    duration_s: float
+    channel: str = "ideal"
+    repetitions: int = 1
+    parking: bool = False  # the embedded experiments' parallel-parking task, else the paper's random test task
+    seed: int = 0
+
+    def cost(self) -> float:
+        """Returns the relative cost of one codec's runs: agent-iterations (repetitions run in one batch)."""
+        return self.agents * self.duration_s * self.iterations
+
+
+def _embedded(name: str, agents: int, horizon: int, iterations: int, repetitions: int) -> FigureRuns:
+    n, h, p, t_end, codecs = next(c for c in CHANNEL_CASES if c[:3] == (agents, horizon, iterations))
+    return FigureRuns(name, tuple(codecs), n, h, p, t_end, CHANNEL, repetitions, parking=True)
+
+
+FIGURE_RUNS = (
+    FigureRuns("example-n2-h20", PAPER_CODECS, 2, 20, 3, T_END_S[2]),
+    _embedded("parking-n4-p27", 4, 20, 27, 3),
+    _embedded("n8-h20-p3", 8, 20, 3, 1),  # the paper did not repeat p_bar = 3: "all variants work well"
+    _embedded("n8-h20-p12", 8, 20, 12, 3),
+    _embedded("n8-h25-p10", 8, 25, 10, 3),
+)
+
+
+def _run_figure(task: tuple[FigureRuns, str]) -> list[paper.Trace]:
+    """Returns the traces of one codec's runs of a figure, its repetitions in one batch (in a worker process)."""
+    from dmpc.batch import simulate_batch
+    from dmpc.channel import parse_channel
+    from dmpc.scenarios import test_scenario
+
+    runs, codec_name = task
+    job = reproduce.Job("figures", codec_name, runs.agents, runs.horizon, runs.seed, runs.duration_s, runs.iterations,
+                        runs.channel)
+    codec, size, solver = reproduce._runtime(job)
+    scenario = (paper.embedded_task if runs.parking else test_scenario)(runs.agents, runs.seed)
+    results = simulate_batch([scenario] * runs.repetitions, runs.horizon, runs.duration_s, solver, codec,
+                             [parse_channel(runs.channel, seed=r) for r in range(runs.repetitions)],
+                             plan_bytes=lambda _: size)
+    return [paper.Trace.of(res, codec_name, r) for r, res in enumerate(results)]
+
+
+def _save_traces(path: Path, runs: FigureRuns, traces: list[paper.Trace]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, runs=json.dumps(asdict(runs)), poses=np.stack([t.poses for t in traces]),
+                        values=np.stack([t.values for t in traces]), goal_poses=traces[0].goal_poses,
+                        info_received=np.array([t.info_received for t in traces]))
+
+
+def _load_traces(path: Path, runs: FigureRuns, codec: str) -> list[paper.Trace] | None:
+    """Returns the kept traces of one codec's runs, or None if there are none made for exactly these runs."""
+    if not path.exists():
+        return None
+    with np.load(path) as f:
+        if str(f["runs"]) != json.dumps(asdict(runs)):
+            return None
+        return [paper.Trace(codec, f["poses"][r], f["values"][r], f["goal_poses"], float(f["info_received"][r]), r)
+                for r in range(len(f["values"]))]
+
+
+def figure_traces(out_dir: Path, workers: int, runs: tuple[FigureRuns, ...] = FIGURE_RUNS
+                  ) -> dict[str, list[paper.Trace]]:
+    """Returns {figure runs' name: traces}, running only the codecs' runs not kept in out_dir yet (costliest first,
+    on `workers` processes)."""
+    from services.environment import configure_core
+
+    traces: dict[str, list[paper.Trace]] = {r.name: [] for r in runs}
+    todo = []
+    for r in runs:
+        for codec in r.codecs:
+            kept = _load_traces(out_dir / r.name / f"{codec}.npz", r, codec)
+            if kept is None:
+                todo.append((r, codec))
+            else:
+                traces[r.name] += kept
+    todo.sort(key=lambda task: -task[0].cost())
+    print(f"figures: {sum(len(r.codecs) for r in runs)} codec runs, {len(todo)} to run ({workers} workers)",
+          file=sys.stderr)
+    started = time.time()
+    pool = mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=configure_core) \
+        if workers > 1 and len(todo) > 1 else None
+    try:
+        results = pool.imap(_run_figure, todo) if pool else map(_run_figure, todo)
+        for k, ((r, codec), got) in enumerate(zip(todo, results, strict=True)):
+            _save_traces(out_dir / r.name / f"{codec}.npz", r, got)
+            traces[r.name] += got
+            print(f"figures: {r.name} {codec} done ({k + 1}/{len(todo)}, {time.time() - started:.0f} s)", file=sys.stderr)
+    finally:
+        if pool is not None:
+            pool.terminate()
+    return traces
+
+
+def markdown_rows(text: str, title: str) -> list[list]:
+    """Returns the rows of the first table under the heading `## title` of a Markdown text (numbers as numbers)."""
+    def cell(v: str):
+        for kind in (int, float):
+            try:
+                return kind(v)
+            except ValueError:
+                continue
+        return v
+
+    lines = text.splitlines()
+    start = lines.index(f"## {title}") if f"## {title}" in lines else len(lines)
+    rows = []
+    for line in lines[start + 1:]:
+        if line.startswith("## "):
+            break
+        if line.startswith("|"):
+            rows.append([cell(v.strip()) for v in line.strip().strip("|").split("|")])
+        elif rows:
+            break
+    return [r for r in rows[2:]]  # without the header and its rule
+
+
+def _cells(records: list[dict]) -> list[tuple[str, int, int, int, float]]:
+    """Returns the table cells (codec, H, N, runs, mean final value) of an experiment's records."""
+    groups: dict[tuple[str, int, int], list[float]] = {}
+    for r in records:
+        groups.setdefault((r["codec"], r["horizon"], r["agents"]), []).append(r["final_cost"])
+    return [(c, h, n, len(vs), float(np.mean(vs))) for (c, h, n), vs in sorted(groups.items())]
+
+
+def make_figures(out_root: Path, docs: Path, workers: int, records: dict[str, list[dict]] | None = None) -> list[Path]:
+    """Returns the PNGs written: the paper's figures of single runs into docs/figures/paper/ (running what is not
+    kept in out_root/figures/) and its mean value over H from the table-h20 and table-horizons cells. The cells come
+    from `records` (`all` passes its experiments'); without them from the tables in `docs`, whose table figures
+    are then redrawn into docs/figures/results/ from the same tables (cdf-y's needs its runs, so it stays)."""
+    folder = docs.parent / "figures" / "paper"
+    folder.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+
+    def save(fig, path: Path) -> None:
+        reproduce._save(fig, path)
+        written.append(path)
+
+    cells = []
+    for name in ("table-h20", "table-horizons", "table-channel"):
+        if records is not None:
+            cells += _cells(records.get(name, [])) if name != "table-channel" else []
+            continue
+        rows = markdown_rows(docs.read_text(), TITLES[name]) if docs.exists() else []
+        print(f"figures: {name} from its table in {docs} ({len(rows)} rows)", file=sys.stderr)
+        if rows:
+            fig = reproduce.channel_figure(rows) if name == "table-channel" else reproduce.value_figure(name, rows)
+            save(fig, docs.parent / "figures" / "results" / f"{name}.png")
+            cells += [tuple(r[:5]) for r in rows if name != "table-channel" and r[2] != "all"]
+    means = paper.horizon_means(cells)
+    theirs = {(c, 20): v[0] for c, v in PAPER_H20.items()}
+    theirs |= {k: 1e-16 if v[0] is None else v[0] for k, v in PAPER_HORIZONS.items()}  # "< 1e-16" drawn at 1e-16
+    if means:
+        save(paper.mean_cost_over_h_figure(means, theirs), folder / "mean-cost-over-h.png")
+    traces = figure_traces(out_root / "figures", workers)
+    save(paper.example_task_figure(traces["example-n2-h20"]), folder / "example-n2-h20.png")
+    save(paper.parking_figure(traces["parking-n4-p27"], ", H = 20, p_bar = 27"), folder / "parking-n4-p27.png")
+    save(paper.value_panels_figure({"N = 8, H = 20, p_bar = 3, T_end = 800 s": traces["n8-h20-p3"],
+                                    "N = 8, H = 20, p_bar = 12, T_end = 200 s": traces["n8-h20-p12"]}),
+         folder / "value-n8-h20.png")
+    save(paper.one_robot_figure(traces["n8-h25-p10"], 0, ", H = 25, p_bar = 10"), folder / "n8-h25-p10.png")
+    for path in written:
+        print(f"figures: {os.path.relpath(path, ROOT) if path.is_relative_to(ROOT) else path}", file=sys.stderr)
+    return written
+
+
+# Where docs/RESULTS.md shows the paper's figures of single runs: beside the table each belongs to.
+PAPER_FIGURES = {
+    "table-h20": [("example-n2-h20", "The paper's example task (its Fig. of two robots at H = 20): the paths with no "
+                   "reduction (arrows: orientation, opacity growing with time), SHRED and LSTM+FFL; right, robot 0's "
+                   "value function with every paper codec. Test task N = 2, seed 0, p_bar = 3, ideal channel.")],
+    "table-horizons": [("mean-cost-over-h", "The paper's figure of the mean value function at T_end over H, every "
+                        "codec (a codec trained for H = 20 only is one mark), ours over N = 2..4 from the table-h20 and "
+                        "table-horizons cells, the paper's dotted (its `<1e-16` drawn at 1e-16).")],
+    "table-channel": [
+        ("parking-n4-p27", "The paper's four-robot parallel-parking figure: N = 4, H = 20, p_bar = 27 on the channel "
+         "model, the paths with no reduction (arrows), SHRED and LSTM+FFLH, and robot 0's value function; of 3 "
+         "repetitions (channel seeds) each codec's best, as the paper depicts."),
+        ("value-n8-h20", "The paper's value functions of the two N = 8, H = 20 experiments (p_bar = 3 and 12) on "
+         "the channel model, parallel-parking task, each codec's best of its repetitions (1 at p_bar = 3, 3 at 12)."),
+        ("n8-h25-p10", "The paper's H = 25, p_bar = 10 figure: robot 0's path with no reduction and LSTM+FFLH "
+         "(N = 8, parallel parking, channel model; the best repetition), and robot 0's value function in every "
+         "repetition (3 per codec)."),
+    ],
+}
+
+
+def _paper_figures(name: str, docs: Path) -> list[str]:
+    """Returns the Markdown lines of the paper's figures that belong to an experiment's table (those drawn)."""
+    lines = []
+    for stem, caption in PAPER_FIGURES.get(name, []):
+        path = docs.parent / "figures" / "paper" / f"{stem}.png"
+        if path.exists():
+            lines += [f"![{stem}]({os.path.relpath(path, docs.parent)})", "", f"{caption} `dmpc reproduce figures`", ""]
+    return lines
+
+
+def insert_paper_figures(docs: Path) -> None:
+    """Puts the paper's figures of single runs into an existing docs/RESULTS.md, each block after its table's
+    figure, in place of what an earlier run put there."""
+    if not docs.exists():
+        return
+    stems = [stem for blocks in PAPER_FIGURES.values() for stem, _ in blocks]
+    lines, out, k = docs.read_text().splitlines(), [], 0
+    while k < len(lines):
+        line = lines[k]
+        k += 1
+        if any(line.startswith(f"![{stem}](") for stem in stems) or line.endswith("`dmpc reproduce figures`"):
+            k += k < len(lines) and not lines[k].strip()  # and the blank line after it
+            continue
+        out.append(line)
+        name = next((n for n in PAPER_FIGURES if line.startswith(f"![{n}](")), None)
+        if name and k < len(lines) and not lines[k].strip():
+            out.append(lines[k])
+            k += 1
+            out += _paper_figures(name, docs)
+    docs.write_text("\n".join(out) + "\n")
