@@ -5,7 +5,8 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images e2e secrets reproduce system-deps clean
+.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images e2e secrets reproduce system-deps clean \
+	pi-image pi-image-test
 
 setup: $(STAMP)
 
@@ -78,3 +79,19 @@ e2e: setup
 
 clean:
 	rm -rf build runs .pytest_cache
+
+# A flashable Raspberry Pi 4 image: Debian bookworm arm64 from Debian packages, the agent as a systemd service
+# configured from dmpc-agent.env on the boot partition (deploy/pi/README.md). Root; stages cached in
+# build/pi-image/cache. -> build/dmpc-pi-<version>-arm64.img, .img.xz, .img.bmap; JSON last line.
+PI_IMAGE := build/dmpc-pi-$(shell sed -n 's/^version = "\(.*\)"/\1/p' pyproject.toml)-arm64.img
+pi-image:
+	nice -n 5 deploy/pi/image/build.sh
+
+# That image booted in QEMU (-M virt, TCG, 2 cores) as agent 1 of an N = 2 sync swarm on this host, then checked
+# over ssh (journal, a bad env file refused). Builds the image first if it is missing. JSON last line.
+pi-image-test: setup
+	@command -v qemu-system-aarch64 >/dev/null && command -v mcopy >/dev/null && command -v sfdisk >/dev/null || \
+	  { echo "installing qemu-system-arm, mtools, fdisk" >&2; apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	    apt-get install -y -qq --no-install-recommends qemu-system-arm mtools fdisk openssh-client >/dev/null; }
+	test -f $(PI_IMAGE) || $(MAKE) pi-image
+	$(PY) -m tools.pi_image_test --image $(PI_IMAGE)
