@@ -370,8 +370,3 @@ def one_robot_figure(traces: Sequence[Trace], robot: int = 0, title: str = ""):
     return fig
 
 
-def embedded_task(agents: int, seed: int):
-    """Returns the task of the paper's embedded experiments: a parallel-parking one (the one place that names it)."""
-    from dmpc.scenarios import parking_scenario
-
-    return parking_scenario(agents, seed)

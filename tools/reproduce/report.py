@@ -371,14 +371,12 @@ def _run_figure(task: tuple[FigureRuns, str]) -> list[paper.Trace]:
     """Returns the traces of one codec's runs of a figure, its repetitions in one batch (in a worker process)."""
     from dmpc.batch import simulate_batch
     from dmpc.channel import parse_channel
-    from dmpc.scenarios import test_scenario
 
     runs, codec_name = task
     job = reproduce.Job("figures", codec_name, runs.agents, runs.horizon, runs.seed, runs.duration_s, runs.iterations,
-                        runs.channel)
+                        runs.channel, family="parking" if runs.parking else "random")
     codec, size, solver = reproduce._runtime(job)
-    scenario = (paper.embedded_task if runs.parking else test_scenario)(runs.agents, runs.seed)
-    results = simulate_batch([scenario] * runs.repetitions, runs.horizon, runs.duration_s, solver, codec,
+    results = simulate_batch([job.scenario] * runs.repetitions, runs.horizon, runs.duration_s, solver, codec,
                              [parse_channel(runs.channel, seed=r) for r in range(runs.repetitions)],
                              plan_bytes=lambda _: size)
     return [paper.Trace.of(res, codec_name, r) for r, res in enumerate(results)]
