@@ -302,14 +302,22 @@ def trainer_phase(compose: Compose, prometheus: str, codec: str) -> dict:
             return None
         return listed.get(codec) if listed.get(codec, {}).get("latest", 1) >= 2 else None
 
+    def published():
+        # The trainer counts a version after its put, and Prometheus scrapes every 5 s: the codec server can hold
+        # the version a scrape before the counter says so (the CI run of 2026-12-16 read 0 here).
+        series = prometheus_query(prometheus, 'sum(dmpc_trainer_versions_published_total{swarm="e2e"})')
+        return series if series and float(series[0]["value"][1]) >= 1 else None
+
     listed = wait(f"the codec server to store {codec}@2 from the trainer", stored, 240, every_s=5)
+    try:
+        wait("dmpc_trainer_versions_published_total >= 1 in Prometheus", published, 60)
+    except E2EError as err:
+        raise E2EError(f"the codec server stores {codec}@{listed['latest']}, but {err}") from None
     value = {}
     for name in ("dmpc_trainer_versions_published_total", "dmpc_trainer_sequences_recorded_total",
                  "dmpc_trainer_validation_loss", "dmpc_trainer_training_seconds_sum"):
         series = wait(f"{name} in Prometheus", lambda n=name: prometheus_query(prometheus, f'sum({n}{{swarm="e2e"}})'), 60)
         value[name] = float(series[0]["value"][1])
-    if value["dmpc_trainer_versions_published_total"] < 1:
-        raise E2EError(f"the trainer's metrics say it published nothing: {value}")
     return {"version": listed["latest"], "versions": listed["versions"],
             "sequences": int(value["dmpc_trainer_sequences_recorded_total"]),
             "validation_loss": value["dmpc_trainer_validation_loss"],
