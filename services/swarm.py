@@ -109,6 +109,7 @@ class SwarmOptions:
     runs: int = 1  # scenarios played one after the other (the same one: --seed)
     trainer: bool = False  # with a codec server (versions in <out>/codec-versions) and the live codec trainer
     sample_every: int = 10  # with the trainer: one raw plan in this many goes to it
+    external_agents: tuple[int, ...] = ()  # agent ids not started here: they join from elsewhere (a Pi, a VM)
 
 
 class Swarm:
@@ -193,8 +194,12 @@ class Swarm:
         if o.models:
             agent_flags += ["--models", str(Path(o.models).resolve())]
         for i in range(o.agents):
-            self._spawn(f"agent-{i}", ["-m", "services.agent", *self.connection(f"agent-{i}"), "--agent-id", str(i),
-                                       "--metrics-port", str(self.agent_ports[i]), *agent_flags])
+            args = ["-m", "services.agent", *self.connection(f"agent-{i}"), "--agent-id", str(i),
+                    "--metrics-port", str(self.agent_ports[i]), *agent_flags]
+            if i in o.external_agents:  # joins from elsewhere; `respawn` could still start it here
+                self.args[f"agent-{i}"] = args
+                continue
+            self._spawn(f"agent-{i}", args)
         self._spawn("simulator", ["-m", "services.simulator", *self.connection("simulator"), "--agents", str(o.agents),
                                   "--horizon", str(o.horizon), "--iterations", str(o.iterations),
                                   "--duration-s", str(o.duration_s), "--seed", str(o.seed), "--family", o.family,
@@ -219,7 +224,7 @@ class Swarm:
 
     def respawn(self, name: str) -> None:
         """Starts a process again with its original flags (an agent rejoins through the `run` queryable)."""
-        if self.procs[name].poll() is None:
+        if name in self.procs and self.procs[name].poll() is None:
             raise RuntimeError(f"{name} is still running")
         self._spawn(name, self.args[name])
 
@@ -305,6 +310,9 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
 
     if args.trainer and args.codec not in LEARNED:
         raise UsageError(f"dmpc swarm: --trainer trains a learned codec; --codec {args.codec} is not one")
+    external = tuple(sorted(set(args.external_agents or ())))
+    if any(not 0 <= i < args.agents for i in external):
+        raise UsageError(f"dmpc swarm: --external-agents must be agent ids 0..{args.agents - 1}")
     if args.channel != "ideal":
         raise UsageError("dmpc swarm: --channel must be ideal; real links (tc on veth pairs) give the swarm its channel")
     validated(args)  # the same checks as `dmpc simulate`: agents, horizon, codec loads and fits
@@ -316,7 +324,7 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
                         models=args.models, mode=args.timing, out=out, metrics=not args.no_metrics,
                         sync_timeout_s=args.sync_timeout_s, log_level=args.log_level,
                         secure=Path(args.secure) if args.secure else None, runs=args.runs, trainer=args.trainer,
-                        sample_every=args.sample_every)
+                        sample_every=args.sample_every, external_agents=external)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -338,6 +346,9 @@ def parser() -> argparse.ArgumentParser:
                    help="also start a codec server and the live codec trainer: it learns from the agents' plans after "
                         "every run and publishes a new version of --codec, which the agents use from their next run")
     p.add_argument("--sample-every", type=int, default=10, help="with --trainer: one raw plan in this many goes to it")
+    p.add_argument("--external-agents", type=int, nargs="+", default=None, metavar="ID",
+                   help="agents not started here: they join from elsewhere through the loopback router (a VM's "
+                        "forwarded port, an ssh tunnel from a Pi); the swarm prints the flags they need")
     p.add_argument("--secure", default=None, metavar="DIR",
                    help="credentials of `dmpc secure init` (TLS, passwords, access control; its swarm name and N). "
                         "Without it the bus is plain TCP on loopback, and the launcher says so")
@@ -366,6 +377,10 @@ def cli(argv: list[str] | None = None) -> int:
         if not args.quiet:
             print(f"swarm {options.swarm}: router {swarm.endpoint}, metrics :{swarm.metrics_port}, "
                   f"agents {swarm.agent_ports}, logs {options.out}/logs", file=sys.stderr)
+        for i in options.external_agents:
+            print(f"dmpc swarm: agent {i} is not started here; start it with --agent-id {i} --agents {options.agents} "
+                  f"--swarm {options.swarm} --connect {swarm.endpoint} (DMPC_AGENT_ID, DMPC_AGENTS, DMPC_SWARM, "
+                  "DMPC_ROUTER on a Pi)", file=sys.stderr)
         if options.secure is None:
             print("dmpc swarm: INSECURE bus (plain TCP on loopback, no authentication): for experiments on this "
                   "machine only; --secure DIR uses the credentials of `dmpc secure init`", file=sys.stderr)

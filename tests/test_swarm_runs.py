@@ -27,9 +27,24 @@ def test_two_runs_each_get_their_record_and_the_summary_lists_both(tmp_path):
     assert summary["runs"][0]["final_cost"] == summary["runs"][1]["final_cost"]
 
 
+def test_an_external_agent_is_left_out_until_it_joins_from_elsewhere(tmp_path):
+    import time
+
+    options = SwarmOptions(agents=2, duration_s=2.0, mode="sync", out=tmp_path / "s", metrics=False,
+                           external_agents=(1,), sync_timeout_s=30.0)
+    with Swarm(options) as swarm:
+        assert "agent-0" in swarm.procs and "agent-1" not in swarm.procs  # the simulator waits for it
+        time.sleep(2.0)
+        assert swarm.procs["simulator"].poll() is None
+        swarm.respawn("agent-1")  # "elsewhere": the flags the swarm kept for it, as a Pi would be configured
+        summary = swarm.wait(timeout_s=180)
+    assert summary["steps"] == 8 and summary["info_received"] == 1.0
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--trainer", "--codec", "dct10"], "not one"),
     (["--runs", "0"], "at least 1"),
+    (["--agents", "2", "--external-agents", "2"], "agent ids 0..1"),
 ])
 def test_bad_trainer_settings_are_refused_with_one_line(argv, message, capsys, tmp_path):
     assert swarm_cli([*argv, "--out", str(tmp_path / "x")]) == 2

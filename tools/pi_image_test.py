@@ -53,20 +53,6 @@ while True:
 """
 
 
-class ExternalAgentSwarm(Swarm):
-    """A local swarm whose agents in `external` are not started here: they join from elsewhere (the VM)."""
-
-    def __init__(self, options: SwarmOptions, external: set[str]):
-        super().__init__(options)
-        self.external = external
-
-    def _spawn(self, name, args):
-        if name in self.external:
-            self.args[name] = args
-            return None
-        return super()._spawn(name, args)
-
-
 def run(cmd: list[str], timeout_s: float = 120, **kw) -> subprocess.CompletedProcess:
     """Returns the finished process; raises CalledProcessError or TimeoutExpired."""
     return subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=timeout_s, **kw)
@@ -179,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["DMPC_SYNC_TIMEOUT_S"] = "180"  # the simulator's wait for a step's inputs (emulated agent)
         options = SwarmOptions(agents=2, duration_s=args.duration_s, iterations=args.iterations, mode="sync",
                                out=work / "run", sync_timeout_s=180.0, start_timeout_s=args.timeout_s,
-                               metrics=False)
-        swarm = ExternalAgentSwarm(options, external={f"agent-{VM_AGENT}"})
+                               metrics=False, external_agents=(VM_AGENT,))
+        swarm = Swarm(options)
         env = work / "dmpc-agent.env"
         env.write_text(f"# pi_image_test: agent {VM_AGENT} of a host swarm, through QEMU's user network\n"
                        f"DMPC_AGENT_ID={VM_AGENT}\nDMPC_AGENTS=2\nDMPC_SWARM={options.swarm}\n"
