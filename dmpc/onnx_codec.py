@@ -27,6 +27,9 @@ from dmpc.codec import CodecError, check_latents, normalise, register
 from dmpc.formation import InputBox
 
 LEARNED = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
+# Their scale-equivariant variants (issue 14): the same graphs wrapped so that the plan's scale is the 11th
+# number; to the runtime just bundles with latent_size 11 (docs/CODECS.md).
+SCALED = tuple(f"{name}-s" for name in LEARNED)
 FORMAT = "dmpc-codec/1"
 DEFAULT_POLICY = "sender-exact"
 
@@ -77,7 +80,8 @@ def session(model: bytes | str):
 
 
 class OnnxCodec:
-    """A learned codec from a bundle: float32 latents of size 10, plans normalised by the input box."""
+    """A learned codec from a bundle: float32 latents of the manifest's size (10; 11 for a scaled variant), plans
+    normalised by the input box."""
 
     latent_dtype = np.dtype("<f4")
     # What an agent uses for its own candidate (DESIGN section 4); docs/CODECS.md has the measurement.
@@ -136,7 +140,7 @@ class OnnxCodec:
             raise CodecError(f"{self.name}: horizon {horizon} outside {self.horizons[0]}..{self.horizons[1]}")
 
     def encode(self, plans: np.ndarray) -> np.ndarray:
-        """Returns float32 latents (B, 10) for plans (B, H, 2) in physical units."""
+        """Returns float32 latents (B, L) for plans (B, H, 2) in physical units."""
         plans = np.asarray(plans, dtype=np.float64)
         if plans.ndim != 3 or plans.shape[2] != 2:
             raise CodecError(f"{self.name}: expected plans (B, H, 2), got {plans.shape}")
@@ -192,5 +196,5 @@ def installed(models_dir: Path | None = None) -> list[str]:
     return names
 
 
-for _name in sorted(set(LEARNED) | set(installed())):
+for _name in sorted(set(LEARNED) | set(SCALED) | set(installed())):
     register(_name, _factory(_name))

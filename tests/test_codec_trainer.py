@@ -142,6 +142,46 @@ def test_fit_lowers_the_loss_and_restores_the_best_weights():
     assert after == pytest.approx(res["validation_loss"], rel=1e-4)  # the weights in the model are the best ones
 
 
+def test_a_training_in_two_sittings_gives_the_weights_of_one(tmp_path):
+    x = plans(256, 20)
+    data = Data({20: x[:230]}, {20: x[230:]})
+    log = open("/dev/null", "w")
+
+    def model():
+        torch.manual_seed(0)
+        return Codec(Arch("shred", layers=1))
+
+    whole = model()
+    one = fit(whole, data, 1e-2, 64, 4, 10, 600, 0, "test", log=log)
+    parted, ck = model(), tmp_path / "shred.partial.pt"
+    first = fit(parted, data, 1e-2, 64, 4, 10, 0.0, 0, "test", log=log, checkpoint=ck, key="k")
+    assert first["stopped"] == "time_box" and first["epochs"] == 1 and ck.exists()
+    again = model()  # a new process: fresh weights, the checkpoint on disk
+    second = fit(again, data, 1e-2, 64, 4, 10, 600, 0, "test", log=log, checkpoint=ck, key="k")
+    assert second["resumed_at_epoch"] == 1 and second["epochs"] == 4 and second["stopped"] == "max_epochs"
+    assert second["validation_loss"] == one["validation_loss"]
+    assert all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), whole.state_dict().values(), strict=True))
+    other = fit(model(), data, 1e-2, 64, 1, 10, 600, 0, "test", log=log, checkpoint=ck, key="another data set")
+    assert other["resumed_at_epoch"] is None and other["epochs"] == 1  # not someone else's checkpoint
+
+
+def test_a_time_boxed_codec_goes_on_in_the_next_sitting_with_the_same_settings(tmp_path):
+    from services.codec_trainer.train import train_codec
+
+    recorded = {20: plans(300, 20, 1)}
+    config = TrainConfig(codecs=("shred-s",), samples_main=300, search_samples=100, trials=1, trial_epochs=1,
+                         search_seconds=30, max_epochs=3, train_seconds=1e-6)
+    first = train_codec("shred-s", recorded, "fp", [1.0, 1.0], config, tmp_path)
+    assert first["training"]["stopped"] == "time_box" and first["training"]["epochs"] == 1
+    assert first["arch"]["scaled"] and first["training"]["objective"] == "relative"
+    again = train_codec("shred-s", recorded, "fp", [1.0, 1.0], config.model_copy(update={"train_seconds": 600.0}),
+                        tmp_path)
+    assert again["training"]["resumed_at_epoch"] == 1 and again["training"]["epochs"] == 3
+    assert again["arch"] == first["arch"] and again["training"]["lr"] == first["training"]["lr"]  # no new search
+    fresh = train_codec("shred-s", recorded, "other data", [1.0, 1.0], config, tmp_path)
+    assert fresh["training"]["resumed_at_epoch"] is None
+
+
 def test_search_is_resumable_from_sqlite(tmp_path):
     x = plans(64, 20)
     data = Data({20: x[:56]}, {20: x[56:]})
@@ -172,3 +212,21 @@ def test_codecs_cli_lists_json(capsys, tmp_path):
 def test_quick_build_config_is_small():
     q = trainer_main.BuildConfig.quick_config(Path("o"), Path("w"))
     assert q.quick and q.record.scenarios_main <= 8 and q.train.max_epochs <= 5
+
+
+def test_a_scaled_variant_can_take_its_paper_codecs_settings_instead_of_a_search(tmp_path):
+    from services.codec_trainer.train import paper_codec_params, train_codec
+
+    (tmp_path / "models" / "lstmp").mkdir(parents=True)
+    (tmp_path / "models" / "lstmp" / "manifest.json").write_text(json.dumps(
+        {"constructor": {"name": "lstmp", "layers": 1, "activation": "tanh", "inner": 25, "outer": 35, "horizon": 20},
+         "training": {"lr": 0.01, "batch": 64}}))
+    params = paper_codec_params(tmp_path / "models", "lstmp-s")
+    assert params["layers"] == 1 and params["lr"] == 0.01 and params["batch"] == 64
+    with pytest.raises(ValueError, match="no settings of ae"):
+        paper_codec_params(tmp_path / "models", "ae-s")
+    config = TrainConfig(codecs=("lstmp-s",), samples_main=100, samples_per_extra_horizon=0, max_epochs=1,
+                         arch_from=tmp_path / "models")
+    record = train_codec("lstmp-s", {20: plans(100, 20)}, "fp", [1.0, 1.0], config, tmp_path / "work")
+    assert record["arch"]["layers"] == 1 and record["arch"]["scaled"] and record["training"]["batch"] == 64
+    assert record["training"]["search_trials"] == 0 and not (tmp_path / "work" / "optuna").exists()

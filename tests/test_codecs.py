@@ -15,7 +15,7 @@ import pytest
 from dmpc.baselines import DctCodec, PcaCodec, QuantisedCodec, fit_pca
 from dmpc.codec import CodecError, codec_names, make_codec
 from dmpc.formation import InputBox
-from dmpc.onnx_codec import LEARNED, OnnxCodec
+from dmpc.onnx_codec import LEARNED, SCALED, OnnxCodec
 
 torch = pytest.importorskip("torch")
 
@@ -226,3 +226,19 @@ def test_shipped_codecs_reconstruct_controller_like_plans(name):
     plans = controller_plans()
     mse = np.mean((codec.decode(codec.encode(plans), 20) - plans) ** 2)
     assert mse < 0.6 * np.mean(plans ** 2)  # better than sending nothing, on the hard first 10 s
+
+
+@pytest.mark.parametrize("name", [n for n in SCALED if (SHIPPED / n / "manifest.json").exists()])
+def test_shipped_scaled_codecs_are_scale_equivariant_and_rebuild_zero(name):
+    codec = make_codec(name, models_dir=SHIPPED)
+    manifest = json.loads((SHIPPED / name / "manifest.json").read_text())
+    assert manifest["latent_size"] == 11 == codec.latent_size(20) and manifest["name"] == name
+    assert manifest["parity"]["scaled"] <= max(1e-5, 2 * manifest["parity"]["torch_float32_noise"])
+    plans = controller_plans()
+    big = plans[np.abs(plans).max(axis=(1, 2)) > 0.1]
+    rebuilt = codec.decode(codec.encode(big), 20)
+    assert np.mean((rebuilt - big) ** 2) < 0.6 * np.mean(big ** 2)
+    for c in (1e-6, 1e-12):  # near the goal: the same shapes, c times smaller, come back c times as close
+        small = codec.decode(codec.encode(c * big), 20)
+        assert np.max(np.abs(small - c * rebuilt)) <= 1e-4 * c
+    assert np.array_equal(codec.decode(codec.encode(np.zeros((2, 20, 2))), 20), np.zeros((2, 20, 2)))

@@ -16,7 +16,17 @@ import pytest
 
 from tools.reproduce import main as reproduce
 from tools.reproduce import report as results_doc
-from tools.reproduce.main import CHANNEL, T_END_S, VARIABLE_H, Job, jobs_for, report, run_batch, run_jobs
+from tools.reproduce.main import (
+    CHANNEL,
+    PAPER_VARIABLE_H,
+    T_END_S,
+    VARIABLE_H,
+    Job,
+    jobs_for,
+    report,
+    run_batch,
+    run_jobs,
+)
 
 
 def _mean(records, codec, key="final_cost"):
@@ -104,11 +114,20 @@ def test_report_writes_csv_markdown_and_a_figure(tmp_path):
 def test_shred_beats_the_variable_horizon_codecs_at_h20():
     """The paper's Table for H = 20: SHRED's value function at the end is below every variable-H codec's."""
     records = []
-    for codec in ("shred", *VARIABLE_H):
+    for codec in ("shred", *PAPER_VARIABLE_H):
         records += run_batch([Job("table-h20", codec, 2, 20, seed, T_END_S[2]) for seed in range(3)])
     shred = _mean(records, "shred")
-    for codec in VARIABLE_H:
+    for codec in PAPER_VARIABLE_H:
         assert shred < _mean(records, codec), f"shred {shred:.2e} vs {codec} {_mean(records, codec):.2e}"
+
+
+@pytest.mark.parametrize("codec", ["shred", "lstm-fflh"])
+def test_the_scale_equivariant_variant_converges_where_its_paper_codec_floors(codec):
+    """Issue 14 on the shipped bundles: <name>-s ends below 1e-14 and below <name> on the same tasks."""
+    jobs = [Job("table-h20", c, 2, 20, seed, T_END_S[2]) for c in (codec, f"{codec}-s") for seed in range(2)]
+    records = run_batch(jobs[:2]) + run_batch(jobs[2:])
+    paper, scaled = _mean(records, codec), _mean(records, f"{codec}-s")
+    assert scaled < 1e-14 and scaled < paper / 1e6, f"{codec} {paper:.2e} vs {codec}-s {scaled:.2e}"
 
 
 def test_on_the_constrained_channel_full_plans_collapse_and_shred_gets_through():
@@ -166,3 +185,42 @@ def test_results_document_includes_the_paper_scale_run_only_when_there_is_one(tm
     cells = len({(r["codec"], r["agents"]) for r in recs})
     assert f"({len(recs)} runs in {cells} cells, {len(recs):.1f} worker-hours;" in text
     assert text.count("| shred | 20 | all | 2 |") == 2  # the main table and the paper-scale one
+
+
+def _records(codec, value, horizon=20, agents=tuple(T_END_S), seeds=20):
+    return [{"codec": codec, "agents": n, "horizon": horizon, "seed": s, "final_cost": value(n, s)}
+            for n in agents for s in range(seeds)]
+
+
+def test_the_improved_section_puts_each_variant_beside_its_paper_codec_and_checks_the_targets(tmp_path):
+    h20 = _records("shred", lambda n, s: 1e-7) + _records("shred-s", lambda n, s: 1e-22 * (s + 1))
+    h20 += _records("shred", lambda n, s: 5.0, seeds=40)[-20:]  # seeds 20..39 of a paper-scale run: left out
+    lines = results_doc.improved_section(h20, [])
+    rows = {r[0]: r for r in results_doc.markdown_rows("\n".join(lines), results_doc.IMPROVED_TITLE)}
+    assert rows["shred"][1:6] == [1e-7] * 5 and rows["shred"][7] == 5.76e-14  # the paper's beside ours
+    assert rows["shred-s"][6] == pytest.approx(1.05e-21, rel=1e-2)
+    text = "\n".join(lines)
+    assert "at most 1e-14: met;" in text and "at any N measured: met." in text
+    bad = h20 + _records("ae", lambda n, s: 1e-8) + _records("ae-s", lambda n, s: 1e-6 if n == 4 else 1e-20)
+    text = "\n".join(results_doc.improved_section(bad, []))
+    assert "NOT met by ae-s" in text and "NOT met: ae-s at N = 4" in text
+
+
+def test_the_improved_section_takes_missing_paper_cells_from_the_document_and_says_so():
+    documented = "\n".join([f"## {results_doc.TITLES['table-h20']}", "", "| codec | H | N | runs | mean | max | min |",
+                            "|---|---|---|---|---|---|---|", "| lstmp | 20 | 2 | 20 | 5.81e-06 | 6.89e-06 | 4.91e-06 |"])
+    h20 = _records("lstmp-s", lambda n, s: 1e-21, agents=(2, 3))
+    horizons = (_records("lstm-fflh", lambda n, s: 1e-5, horizon=30, agents=(2, 3, 4), seeds=6)
+                + _records("lstm-fflh-s", lambda n, s: 1e-20, horizon=30, agents=(2, 3, 4), seeds=6))
+    text = "\n".join(results_doc.improved_section(h20, horizons, documented))
+    assert "| lstmp | 5.81e-06* | - |" in text and "from the table-h20 table above" in text
+    assert "so far met (not every N measured yet for lstmp-s)" in text
+    assert "lstm-fflh-s below 1e-10 at H = 30: 1.00e-20, met" in text and "| lstm-fflh (paper) | 1.45e-05 |" in text
+
+
+def test_insert_section_replaces_an_earlier_one(tmp_path):
+    docs = tmp_path / "R.md"
+    docs.write_text("# R\n\n## A\n\nold\n\n## Where and why we differ\n\nend\n")
+    results_doc.insert_section(docs, "B", ["## B", "", "new", ""])
+    results_doc.insert_section(docs, "A", ["## A", "", "newer", ""])
+    assert docs.read_text() == "# R\n\n## A\n\nnewer\n\n## B\n\nnew\n\n## Where and why we differ\n\nend\n"

@@ -63,7 +63,7 @@ def rows(names: list[str], calls: int) -> list[str]:
             out.append(f"| {name} | {horizon} | {size} x {dtype.str} | {size * dtype.itemsize} "
                        f"| {plan_message_size(name, size, dtype)} | {enc1:.1f} | {dec1:.1f} | {enc7:.1f} | {dec7:.1f} |")
             decode_us[(name, horizon)] = dec1
-    return out + targets(decode_us)
+    return out + targets(decode_us) + variant_ratios(decode_us)
 
 
 def targets(decode_us: dict[tuple[str, int], float]) -> list[str]:
@@ -80,6 +80,26 @@ def targets(decode_us: dict[tuple[str, int], float]) -> list[str]:
     if lines:
         lines = ["", "Decode at batch 1 against the targets (how the graphs are built and why the relu-FFL decoders stay "
                  "above 2x: services/codec_trainer/export.py and docs/CODECS.md):", ""] + lines
+    return lines
+
+
+# An improved (scaled) codec's decode may cost at most this multiple of its paper codec's (issue 14).
+VARIANT_LIMIT = 1.2
+
+
+def variant_ratios(decode_us: dict[tuple[str, int], float]) -> list[str]:
+    """Returns a line per scaled variant (`<name>-s`) comparing its batch-1 decode with its paper codec's, same H."""
+    lines = []
+    for (name, horizon), us in sorted(decode_us.items()):
+        base = decode_us.get((name.removesuffix("-s"), horizon))
+        if not name.endswith("-s") or base is None:
+            continue
+        ratio = us / base
+        lines.append(f"- {name}: {us:.1f} us at H = {horizon} = {ratio:.2f}x {name[:-2]}'s {base:.1f} us; "
+                     f"target {VARIANT_LIMIT}x {'met' if ratio <= VARIANT_LIMIT else 'NOT met'}")
+    if lines:
+        lines = ["", "Decode at batch 1 of the scale-equivariant variants against their paper codecs (the same graph "
+                 "and two or three nodes more: services/codec_trainer/export.py):", ""] + lines
     return lines
 
 

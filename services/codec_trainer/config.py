@@ -15,6 +15,10 @@ from services.settings import ConnectionSettings
 # The paper's six learned codecs (torch modules in models.py). Named here, not imported from there, so
 # that the runtime image (no torch) can read these settings.
 NAMES = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
+# Their scale-equivariant variants (models.Arch.scaled, issue 14): the same networks on the plan divided by its
+# largest entry, which is sent as an 11th number.
+VARIANTS = tuple(f"{name}-s" for name in NAMES)
+CODECS = NAMES + VARIANTS
 
 # The paper's numbers (section 4), for the manifests' record of what was scaled down.
 PAPER = {"scenarios_main": 2000, "scenarios_per_extra_horizon": 200, "max_epochs": 200}
@@ -44,7 +48,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    codecs: tuple[str, ...] = NAMES
+    codecs: tuple[str, ...] = CODECS
     samples_main: int = Field(100_000, ge=10, description="H = 20 sequences used (subsample of the recording)")
     samples_per_extra_horizon: int = Field(15_000, ge=0, description="sequences per extra H used")
     search_samples: int = Field(30_000, ge=10, description="sequences per Optuna trial (from the training split)")
@@ -60,12 +64,15 @@ class TrainConfig(BaseModel):
     max_horizon: int = Field(25, ge=2, description="decoder unrolled to this H (the trained range's end)")
     long_horizon: int = Field(30, ge=0, description="a second decoder unrolled to this H serves max_horizon+1.."
                               "long_horizon (the paper tests up to 30); 0: none")
+    arch_from: Path | None = Field(None, description="a models folder: each scaled variant (<name>-s) takes its paper "
+                                   "codec's settings (layers, activation, sizes, lr, batch) from <name>/manifest.json "
+                                   "there instead of a search, so the two differ only in the scaling")
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
-        unknown = set(self.codecs) - set(NAMES)
+        unknown = set(self.codecs) - set(CODECS)
         if unknown:
-            raise ValueError(f"unknown codecs {sorted(unknown)}; known: {', '.join(NAMES)}")
+            raise ValueError(f"unknown codecs {sorted(unknown)}; known: {', '.join(CODECS)}")
         if self.min_horizon > self.max_horizon:
             raise ValueError("min_horizon must be <= max_horizon")
         if self.long_horizon and self.long_horizon <= self.max_horizon:
@@ -90,7 +97,8 @@ class BuildConfig(BaseModel):
         once, about 20 s), a few epochs, the whole pipeline in about a minute."""
         return cls(out=out, work=work, quick=True,
                    record=RecordConfig(scenarios_main=4, scenarios_per_extra_horizon=2, extra_horizons=(25,), duration_s=20.0),
-                   train=TrainConfig(samples_main=2000, samples_per_extra_horizon=200, search_samples=600, max_epochs=3,
+                   train=TrainConfig(codecs=NAMES + ("shred-s", "lstm-fflh-s"),  # a scaled FNN and LSTM decoder
+                                     samples_main=2000, samples_per_extra_horizon=200, search_samples=600, max_epochs=3,
                                      trial_epochs=1, patience=2, trials=1, search_seconds=20, train_seconds=30))
 
 

@@ -3,6 +3,7 @@
     python -m services.codec_trainer.evaluate --codecs none,shred,lstm-fflh --agents 2,3,4 --seeds 20
     python -m services.codec_trainer.evaluate --table          # Markdown tables from the stored runs
     python -m services.codec_trainer.evaluate --val-mse        # reconstruction MSE on the validation split
+    python -m services.codec_trainer.evaluate --val-mse --relative   # the same, each plan's error / its max |u|
 
 Each run is `dmpc.closed_loop.simulate(test_scenario(N, seed), H = 20, p_bar = 3, 200 s, kinematic
 plant, ideal channel)`; results are appended to a JSON-lines file, one line per run, so an
@@ -136,8 +137,10 @@ def table(path: Path, policy: str = "sender-exact") -> str:
     return "\n".join(lines)
 
 
-def validation_mse(work: Path, codecs: list[str], count: int = 20_000) -> str:
-    """Returns a Markdown table of each codec's MSE (plans / box) on the build's validation split, per H."""
+def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative: bool = False) -> str:
+    """Returns a Markdown table of each codec's MSE (plans / box) on the build's validation split, per H; relative:
+    each plan's error divided by its scale max |u| first (the zero plans left out), what decides the closed loop
+    near the goal, where the plans shrink."""
     from dmpc.codec import CodecError, make_codec
     from services.codec_trainer.config import TrainConfig
     from services.codec_trainer.record import load
@@ -158,7 +161,11 @@ def validation_mse(work: Path, codecs: list[str], count: int = 20_000) -> str:
                 cells.append("-")
                 continue
             rebuilt = np.concatenate([codec.decode(codec.encode(x[k:k + 512]), h) for k in range(0, len(x), 512)])
-            cells.append(f"{np.mean((rebuilt - x) ** 2):.2e}")
+            err = rebuilt - x
+            if relative:
+                scale = np.abs(x).max(axis=(1, 2), keepdims=True)
+                err = err[scale[:, 0, 0] > 0] / scale[scale[:, 0, 0] > 0]
+            cells.append(f"{np.mean(err ** 2):.2e}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -166,7 +173,8 @@ def validation_mse(work: Path, codecs: list[str], count: int = 20_000) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Returns the exit code after running the study or printing a table."""
     p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0])
-    p.add_argument("--codecs", default="none,f32,f16,dct10,pca10,shred,ae,cell-lstm,lstmp,lstm-ffl,lstm-fflh")
+    p.add_argument("--codecs", default="none,f32,f16,dct10,pca10,shred,ae,cell-lstm,lstmp,lstm-ffl,lstm-fflh,"
+                   "shred-s,ae-s,cell-lstm-s,lstmp-s,lstm-ffl-s,lstm-fflh-s")
     p.add_argument("--agents", default="2,3,4")
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--policies", default="sender-exact")
@@ -176,13 +184,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--table", action="store_true", help="print the tables and exit")
     p.add_argument("--val-mse", action="store_true", help="print the validation-split MSE per codec and exit")
+    p.add_argument("--relative", action="store_true", help="with --val-mse: the error relative to each plan's scale")
     p.add_argument("--work", type=Path, default=Path("build/codec_trainer"), help="the build's work folder")
     args = p.parse_args(argv)
     if args.table:
         print(table(args.results))
         return 0
     if args.val_mse:
-        print(validation_mse(args.work, args.codecs.split(",")))
+        print(validation_mse(args.work, args.codecs.split(","), relative=args.relative))
         return 0
     study(args.codecs.split(","), [int(n) for n in args.agents.split(",")], args.seeds, args.policies.split(","),
           args.duration_s, args.horizon, args.workers, args.results)

@@ -28,6 +28,11 @@ What remains is the floor of this design: lstm-ffl runs 50 LSTM nodes (2 layers 
 sequential because every step's input is the previous step's top output), about 100 us on their own.
 A variable-horizon decoder is unrolled for `max_horizon` steps; decoding H <= max_horizon takes the
 first H steps (the recurrence emits u(H-1), u(H-2), ... and does not depend on H otherwise).
+
+A scaled variant (`Arch.scaled`) is the same graphs wrapped: the encoder divides the plan by
+s = max(max |u|, SCALE_FLOOR) first (Abs, ReduceMax, Max, Div) and appends s to the code (Reshape,
+Concat); the decoder splits s off the 11 numbers and multiplies the output by it (Split and one Mul;
+Unsqueeze too for the LSTM decoders' steps), so its decode pays two or three nodes more.
 """
 
 from __future__ import annotations
@@ -46,7 +51,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from dmpc.onnx_codec import session
 from schemas.codec import WEIGHTS_FILE
-from services.codec_trainer.models import FIXED_HORIZON, LATENT, Codec
+from services.codec_trainer.models import FIXED_HORIZON, LATENT, SCALE_FLOOR, Codec
 
 OPSET = 17
 _ONNX_ACT = {"tanh": "Tanh", "relu": "Relu", "leaky_relu": "LeakyRelu", "identity": None}
@@ -153,9 +158,49 @@ def encoder_model(model: Codec) -> onnx.ModelProto:
     assert g.nodes[-1].output[0] == latent  # the last node computes the latent: give it its interface name
     g.nodes[-1].output[0] = "latent"
     h_dim: str | int = a.horizon if a.name in FIXED_HORIZON else "H"
+    if a.scaled:
+        _scale_encoder(g)
     inputs = [helper.make_tensor_value_info("plans", TensorProto.FLOAT, ["B", h_dim, 2])]
-    outputs = [helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])]
-    return g.model(inputs, outputs, f"dmpc {a.name} encoder")
+    outputs = [helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", a.latent_size])]
+    return g.model(inputs, outputs, f"dmpc {a.codec_name} encoder")
+
+
+def _rename(g: _Graph, old: str, new: str) -> None:
+    for node in g.nodes:
+        for names in (node.input, node.output):
+            for k, name in enumerate(names):
+                if name == old:
+                    names[k] = new
+
+
+def _scale_encoder(g: _Graph) -> None:
+    """Wraps an encoder graph (plans -> latent): plans / max(s, SCALE_FLOOR) go in, s = max |plans| is appended."""
+    _rename(g, "plans", "scale/unit_plans")
+    _rename(g, "latent", "scale/code")
+    body, g.nodes = g.nodes, []
+    s = g.one("ReduceMax", [g.one("Abs", ["plans"])], axes=[1, 2], keepdims=1)  # (B, 1, 1)
+    g.nodes.append(helper.make_node("Div", ["plans", g.one("Max", [s, g.const(np.array(SCALE_FLOOR))])],
+                                    ["scale/unit_plans"]))
+    g.nodes.extend(body)
+    g.nodes.append(helper.make_node("Concat", ["scale/code", g.one("Reshape", [s, g.const(np.array([-1, 1]))])],
+                                    ["latent"], axis=1))
+
+
+def _scale_decoder(g: _Graph, output: str) -> None:
+    """Wraps a decoder graph (latent -> output): the code is latent[:, :10], the output is multiplied by latent[:, 10]."""
+    _rename(g, "latent", "scale/code")
+    body, g.nodes = g.nodes, []
+    g.nodes.append(helper.make_node("Split", ["latent", g.const(np.array([LATENT, 1]))], ["scale/code", "scale/s"],
+                                    axis=1))
+    g.nodes.extend(body)
+    last = g.nodes[-1]
+    if last.op_type == "Reshape":  # fixed horizon: scale the (B, 2H) rows before they become (B, H, 2)
+        last.input[0] = g.one("Mul", [last.input[0], "scale/s"])
+        g.nodes.append(g.nodes.pop(-2))  # the Mul was appended after the Reshape that consumes it
+        return
+    _rename(g, output, "scale/unit_out")
+    s = g.one("Unsqueeze", ["scale/s", g.const(np.array([2]))])  # (B, 1, 1)
+    g.nodes.append(helper.make_node("Mul", ["scale/unit_out", s], [output]))
 
 
 # The bias unit (see the module docstring): its i, f, o gates get this pre-activation from its own output
@@ -319,20 +364,23 @@ def decoder_model(model: Codec, max_horizon: int = 25) -> onnx.ModelProto:
     takes the first H steps and reverses them.
     """
     a, g = model.arch, _Graph()
+    latent = [helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", a.latent_size])]
     if a.name in FIXED_HORIZON:
         out = _emit_fnn(g, "latent", _fnn_layers(model.dec_fnn), a.activation)
         g.one("Reshape", [out, g.const(np.array([-1, a.horizon, 2]))])
         g.nodes[-1].output[0] = "plans"
-        return g.model([helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])],
-                       [helper.make_tensor_value_info("plans", TensorProto.FLOAT, ["B", a.horizon, 2])],
-                       f"dmpc {a.name} decoder")
+        if a.scaled:
+            _scale_decoder(g, "plans")
+        return g.model(latent, [helper.make_tensor_value_info("plans", TensorProto.FLOAT, ["B", a.horizon, 2])],
+                       f"dmpc {a.codec_name} decoder")
     wt, m = _decoder_weights(model), a.hidden + 1
     autonomous = a.layers == 1 and wt["phi"] == "identity"
     (_autonomous_decoder if autonomous else _unrolled_decoder)(g, a, wt, m, max_horizon)
+    if a.scaled:
+        _scale_decoder(g, "steps")
     kind = "one LSTM node for all" if autonomous else "one LSTM node per layer and step,"
-    return g.model([helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["B", LATENT])],
-                   [helper.make_tensor_value_info("steps", TensorProto.FLOAT, ["B", max_horizon, 2])],
-                   f"dmpc {a.name} decoder, {kind} {max_horizon} steps")
+    return g.model(latent, [helper.make_tensor_value_info("steps", TensorProto.FLOAT, ["B", max_horizon, 2])],
+                   f"dmpc {a.codec_name} decoder, {kind} {max_horizon} steps")
 
 
 def parity_report(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto,
@@ -411,12 +459,12 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
         long = decoder_model(model, long_horizon)
         long_report = parity_report(model, encoder, long, held_out, decode_horizon=long_horizon)
         if not long_report["scaled"] <= _parity_limit(long_report, tolerance):
-            raise RuntimeError(f"{a.name}: the H = {long_horizon} decoder differs from torch by {long_report['scaled']:.2e}")
+            raise RuntimeError(f"{a.codec_name}: the H = {long_horizon} decoder differs from torch by {long_report['scaled']:.2e}")
         decoders[f"decoder_h{long_horizon}.onnx"] = long_horizon
         report = {**report, "long_decoder": long_report}
     limit = _parity_limit(report, tolerance)
     if not report["scaled"] <= limit:
-        raise RuntimeError(f"{a.name}: onnxruntime differs from torch by {report['scaled']:.2e} > {limit:.1e}")
+        raise RuntimeError(f"{a.codec_name}: onnxruntime differs from torch by {report['scaled']:.2e} > {limit:.1e}")
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx.save(encoder, out_dir / "encoder.onnx")
     onnx.save(decoder, out_dir / "decoder.onnx")
@@ -428,16 +476,18 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
     manifest = {
         "format": "dmpc-codec/1",
         "kind": "onnx",
-        "name": a.name,
+        "name": a.codec_name,
         "architecture": a.name,
         "constructor": a.to_dict(),
-        "latent_size": LATENT,
+        "latent_size": a.latent_size,
         "latent_dtype": "<f4",
         "horizons_trained": sorted(int(h) for h in info.get("horizons", [a.horizon])),
         "horizon_range": [a.horizon, a.horizon] if fixed else [min_horizon, max(decoders.values())],
         "decoder_output": "plans" if fixed else "reverse_steps",
         "decoders": [{"file": f, "steps": a.horizon if fixed else k} for f, k in decoders.items()],
-        "normalisation": {"kind": "input_box", "divide_by": info.get("box_upper", [1.0, 1.0])},
+        "normalisation": {"kind": "input_box", "divide_by": info.get("box_upper", [1.0, 1.0]),
+                          **({"scale": {"kind": "max_abs", "latent_index": LATENT, "floor": SCALE_FLOOR}}
+                             if a.scaled else {})},
         "validation_loss": info.get("validation_loss"),
         "parity_max_abs": max(report["latent_max_abs"], report["plan_max_abs"]),
         "parity": {**report, "tolerance": limit, "held_out_sequences": {str(h): len(v) for h, v in held_out.items()},

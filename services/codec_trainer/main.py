@@ -69,12 +69,18 @@ def build(config: BuildConfig) -> dict:
     todo = []
     for name in config.train.codecs:
         done = config.work / "checkpoints" / f"{name}.json"
-        if done.exists() and json.loads(done.read_text()).get("data_fingerprint") == fp and not config.quick:
+        record = json.loads(done.read_text()) if done.exists() else {}
+        unfinished = (record.get("training", {}).get("stopped") == "time_box"
+                      and (config.work / "checkpoints" / f"{name}.partial.pt").exists())
+        if record.get("data_fingerprint") == fp and not config.quick and not unfinished:
             print(f"{name}: reusing checkpoint {done}", file=sys.stderr)
             continue
+        if unfinished:  # its last sitting hit the time box: go on after its last epoch
+            print(f"{name}: resuming its training (stopped by the time box after {record['training']['epochs']} "
+                  "epochs)", file=sys.stderr)
         todo.append((name, str(data_path), box_upper, config.train, str(config.work)))
     # The slow LSTM-decoded codecs first, so the two workers finish together.
-    todo.sort(key=lambda j: j[0] in ("shred", "ae"))
+    todo.sort(key=lambda j: j[0].removesuffix("-s") in ("shred", "ae"))
     if todo:
         with multiprocessing.get_context("spawn").Pool(min(config.train.workers, len(todo)), initializer=configure_core) as pool:
             for rec in pool.imap_unordered(_train_one, todo):
@@ -138,7 +144,7 @@ def _build_config(args) -> BuildConfig:
     changes: dict = {}
     if args.codecs:
         changes["codecs"] = tuple(args.codecs.split(","))
-    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials"):
+    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials", "arch_from"):
         if getattr(args, flag, None) is not None:
             changes[flag] = getattr(args, flag)
     if changes:
@@ -155,13 +161,16 @@ def train_cli(argv: list[str]) -> int:
         s.add_argument("--out", default="models", help="folder for the bundles")
         s.add_argument("--work", default=None, help="recording, checkpoints, optuna (default build/codec_trainer[-quick])")
         s.add_argument("--quick", action="store_true", help="the CI variant: a few scenarios and epochs")
-        s.add_argument("--codecs", default=None, help="comma-separated subset of the six learned codecs")
+        s.add_argument("--codecs", default=None, help="comma-separated subset of the learned codecs "
+                       "(the paper's six and their scaled variants, e.g. shred-s)")
         s.add_argument("--max-horizon", type=int, default=None, help="unroll the LSTM decoders to this H (default 25)")
         s.add_argument("--long-horizon", type=int, default=None,
                        help="add a second LSTM decoder for H up to this (default 30; 0: none)")
         s.add_argument("--search-seconds", type=float, default=None, help="Optuna time box per codec")
         s.add_argument("--train-seconds", type=float, default=None, help="final training time box per codec")
         s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
+        s.add_argument("--arch-from", type=Path, default=None,
+                       help="models folder: each <name>-s takes the settings of <name>'s bundle there (no search)")
         s.add_argument("--signing-key", type=Path, default=None,
                        help="codec-signing.key of `dmpc secure init`: sign every exported bundle (manifest.sig)")
     w = sub.add_parser("weights", help="write weights.npz (a live version's warm start) read back from the ONNX graphs")
@@ -270,10 +279,10 @@ def codecs_cli(argv: list[str]) -> int:
                 lo, hi = r["horizons"]
                 val = f" val MSE {r['validation_loss']:.2e}" if r.get("validation_loss") is not None else ""
                 versions = ",".join(map(str, r["versions"]))
-                print(f"{r['name']:10s} latent {r['latent_size_h20']:3d} x {r['latent_dtype']} = {r['wire_bytes_h20']:4d} B"
+                print(f"{r['name']:12s} latent {r['latent_size_h20']:3d} x {r['latent_dtype']} = {r['wire_bytes_h20']:4d} B"
                       f" at H=20, H {lo}..{hi}{val}, versions {versions}")
             else:
-                print(f"{r['name']:10s} unavailable: {r['error']}")
+                print(f"{r['name']:12s} unavailable: {r['error']}")
     return 0
 
 

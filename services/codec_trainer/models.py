@@ -2,7 +2,12 @@
 
     python -m services.codec_trainer.models      # prints each codec's parameter count and a round trip shape
 
-Every model maps normalised plans (B, H, 2) to a latent (B, 10) and back. The LSTM decoders are
+Every model maps normalised plans (B, H, 2) to a latent (B, 10) and back. A scale-equivariant variant
+(`Arch.scaled`, codec name `<name>-s`, issue 14) sends one more number, the plan's scale s = max |u| (the
+box-normalised plan's largest entry), and runs the same network on the plan divided by s; the decoder's
+output is multiplied by s. Its error shrinks with the plan, and the zero plan is rebuilt as zero exactly,
+where a plain decoder rebuilds it with a fixed error that keeps the closed loop from converging. It is
+trained on the relative error (`Codec.error`). The LSTM decoders are
 autoregressive and rebuild the plan in reverse order: decoder step tau = 1..H emits u(H - tau), and
 its output is the next step's input. Only the last encoder layer's state is sent; only the first
 decoder layer starts from it, the others start at zero. `Arch` holds the constructor arguments, so a
@@ -19,6 +24,9 @@ from torch import nn
 from services.codec_trainer.config import NAMES
 
 LATENT = 10
+SCALED_SUFFIX = "-s"
+# Below this scale a plan is the zero plan: it is divided by SCALE_FLOOR instead (and rebuilt times s, about 0).
+SCALE_FLOOR = 1e-30
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU, "identity": nn.Identity}
 LSTM_DECODED = ("cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh")
 FIXED_HORIZON = ("shred", "ae")
@@ -34,6 +42,7 @@ class Arch:
     inner: int = 25  # SHRED: hidden layer next to the code; AE: encoder/decoder hidden sizes
     outer: int = 35  # SHRED: hidden layer next to the output
     horizon: int = 20  # fixed-horizon codecs only
+    scaled: bool = False  # the scale-equivariant variant: s = max |u| is the latent's 11th number
 
     def __post_init__(self) -> None:
         if self.name not in NAMES:
@@ -42,6 +51,16 @@ class Arch:
             raise ValueError(f"layers must be 1..3, got {self.layers}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+
+    @property
+    def codec_name(self) -> str:
+        """Returns the name the codec is served under: the architecture's, `-s` for the scaled variant."""
+        return self.name + SCALED_SUFFIX if self.scaled else self.name
+
+    @property
+    def latent_size(self) -> int:
+        """Returns the numbers sent per plan: the code, plus the scale for the scaled variant."""
+        return LATENT + int(self.scaled)
 
     @property
     def hidden(self) -> int:
@@ -106,8 +125,20 @@ def _fnn(sizes: list[int], activation: str) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
+def parse_name(codec: str) -> tuple[str, bool]:
+    """Returns (architecture, scaled) of a codec name: `shred` -> ("shred", False), `shred-s` -> ("shred", True)."""
+    if codec.endswith(SCALED_SUFFIX) and codec[: -len(SCALED_SUFFIX)] in NAMES:
+        return codec[: -len(SCALED_SUFFIX)], True
+    return codec, False
+
+
+def plan_scale(plans: torch.Tensor) -> torch.Tensor:
+    """Returns each plan's scale s = max |u| over its steps and inputs (B, 1, 1) for plans (B, H, 2)."""
+    return plans.abs().amax(dim=(1, 2), keepdim=True)
+
+
 class Codec(nn.Module):
-    """One of the six codecs: `encode` (B, H, 2) -> (B, 10), `decode` (B, 10), H -> (B, H, 2)."""
+    """One of the six codecs: `encode` (B, H, 2) -> (B, 10), `decode` (B, 10), H -> (B, H, 2); scaled: 11 numbers."""
 
     def __init__(self, arch: Arch):
         super().__init__()
@@ -136,7 +167,27 @@ class Codec(nn.Module):
         return ACTIVATIONS[self.arch.activation]()(x)
 
     def encode(self, plans: torch.Tensor) -> torch.Tensor:
-        """Returns latents (B, 10) for normalised plans (B, H, 2)."""
+        """Returns latents (B, 10), or (B, 11) with the scale last, for normalised plans (B, H, 2)."""
+        if not self.arch.scaled:
+            return self._encode(plans)
+        s = plan_scale(plans)  # (B, 1, 1)
+        return torch.cat([self._encode(plans / s.clamp_min(SCALE_FLOOR)), s.reshape(-1, 1)], dim=1)
+
+    def decode(self, z: torch.Tensor, horizon: int) -> torch.Tensor:
+        """Returns normalised plans (B, H, 2) from latents (B, 10), or (B, 11) with the scale last."""
+        if not self.arch.scaled:
+            return self._decode(z, horizon)
+        return self._decode(z[:, :LATENT], horizon) * z[:, LATENT:].reshape(-1, 1, 1)
+
+    def error(self, plans: torch.Tensor) -> torch.Tensor:
+        """Returns the squared reconstruction error (B, H, 2) that training minimises: relative to each plan's scale
+        for the scaled variant (every plan counts alike, the near-zero ones too), absolute otherwise."""
+        diff = self(plans) - plans
+        if self.arch.scaled:
+            diff = diff / plan_scale(plans).clamp_min(SCALE_FLOOR)
+        return diff ** 2
+
+    def _encode(self, plans: torch.Tensor) -> torch.Tensor:
         name = self.arch.name
         if name == "ae":
             return self.enc_fnn(plans.reshape(len(plans), -1))
@@ -173,8 +224,7 @@ class Codec(nn.Module):
             return self.head(top)
         return self.head(self.act(top))
 
-    def decode(self, z: torch.Tensor, horizon: int) -> torch.Tensor:
-        """Returns normalised plans (B, H, 2) from latents (B, 10)."""
+    def _decode(self, z: torch.Tensor, horizon: int) -> torch.Tensor:
         name = self.arch.name
         if name in FIXED_HORIZON:
             if horizon != self.arch.horizon:
@@ -195,10 +245,11 @@ class Codec(nn.Module):
 
 if __name__ == "__main__":
     for codec_name in NAMES:
-        model = Codec(Arch(codec_name))
-        x = torch.rand(3, 20, 2) * 2 - 1
-        print(f"{codec_name:10s} params={sum(p.numel() for p in model.parameters()):5d} "
-              f"latent={tuple(model.encode(x).shape)} plan={tuple(model(x).shape)}")
+        for scaled in (False, True):
+            model = Codec(Arch(codec_name, scaled=scaled))
+            x = torch.rand(3, 20, 2) * 2 - 1
+            print(f"{model.arch.codec_name:12s} params={sum(p.numel() for p in model.parameters()):5d} "
+                  f"latent={tuple(model.encode(x).shape)} plan={tuple(model(x).shape)}")
 
 
 def anchor_zero(model: Codec) -> float:
@@ -209,6 +260,8 @@ def anchor_zero(model: Codec) -> float:
     received plans that far off however small the sent ones are. Only SHRED and AE: their decoder ends in a linear
     layer, so the shift is exact and the graph stays the same; a recurrent decoder feeds its outputs back.
     """
+    if model.arch.scaled:
+        raise ValueError(f"{model.arch.codec_name}: a scaled codec rebuilds the zero plan as zero, no anchor needed")
     if model.arch.name not in FIXED_HORIZON:
         raise ValueError(f"{model.arch.name}: the zero anchor needs a fixed-horizon decoder (shred, ae)")
     last = [m for m in model.dec_fnn if isinstance(m, nn.Linear)][-1]

@@ -23,7 +23,7 @@ import optuna
 import torch
 
 from services.codec_trainer.config import TrainConfig
-from services.codec_trainer.models import FIXED_HORIZON, Arch, Codec
+from services.codec_trainer.models import FIXED_HORIZON, Arch, Codec, parse_name
 
 Split = dict[int, np.ndarray]
 
@@ -81,8 +81,9 @@ def _batches(split: Split, batch: int, rng: np.random.Generator) -> list[torch.T
     return [out[k] for k in rng.permutation(len(out))]
 
 
-def evaluate(model: Codec, split: Split, batch: int = 4096) -> float:
-    """Returns the mean squared error over all sequences of a split (normalised units)."""
+def evaluate(model: Codec, split: Split, batch: int = 4096, objective: bool = True) -> float:
+    """Returns the mean of the training objective (`Codec.error`: relative for a scaled codec) over all sequences
+    of a split, or with objective=False the plain mean squared error (normalised units, the paper's measure)."""
     model.eval()
     total, count = 0.0, 0
     with torch.no_grad():
@@ -90,25 +91,43 @@ def evaluate(model: Codec, split: Split, batch: int = 4096) -> float:
             t = torch.from_numpy(v)
             for k in range(0, len(t), batch):
                 x = t[k:k + batch]
-                total += float(torch.sum((model(x) - x) ** 2))
+                total += float(torch.sum(model.error(x) if objective else (model(x) - x) ** 2))
                 count += x.numel()
     return total / max(count, 1)
 
 
 def fit(model: Codec, data: Data, lr: float, batch: int, max_epochs: int, patience: int, seconds: float, seed: int,
-        label: str, log=sys.stderr, report=None) -> dict:
-    """Returns {"validation_loss", "epochs", "stopped"}; trains `model` in place and restores its best weights."""
+        label: str, log=sys.stderr, report=None, checkpoint: Path | None = None, key: str = "") -> dict:
+    """Returns {"validation_loss", "epochs", "stopped", "resumed_at_epoch"}; trains `model` in place and restores its
+    best weights.
+
+    With `checkpoint`, every epoch ends by writing the whole state there (weights, best weights, Adam, the plateau
+    schedule, the shuffling generator), and a fit that finds a checkpoint of the same `key` goes on after its epoch,
+    so a long training runs in sittings of `seconds` each and gives the same epochs as one sitting would.
+    """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.1, patience=5)
     best, best_state, since, started = math.inf, copy.deepcopy(model.state_dict()), 0, time.perf_counter()
-    stopped, epoch = "max_epochs", 0
-    for epoch in range(1, max_epochs + 1):
+    stopped, epoch, first = "max_epochs", 0, 1
+    saved = _load_checkpoint(checkpoint, key, label, log)
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["optimizer"])
+        sched.load_state_dict(saved["scheduler"])
+        rng.bit_generator.state = json.loads(saved["rng"])
+        best, best_state, since, first = saved["best"], saved["best_state"], saved["since"], saved["epoch"] + 1
+        epoch = saved["epoch"]
+        if since >= patience or epoch >= max_epochs:  # the last sitting ended with the training
+            model.load_state_dict(best_state)
+            return {"validation_loss": best, "epochs": epoch, "resumed_at_epoch": epoch,
+                    "stopped": "early_stopping" if since >= patience else "max_epochs"}
+    for epoch in range(first, max_epochs + 1):
         model.train()
         for x in _batches(data.train, batch, rng):
             opt.zero_grad()
-            loss = torch.mean((model(x) - x) ** 2)
+            loss = torch.mean(model.error(x))
             loss.backward()
             opt.step()
         val = evaluate(model, data.val)
@@ -117,6 +136,11 @@ def fit(model: Codec, data: Data, lr: float, batch: int, max_epochs: int, patien
             best, best_state, since = val, copy.deepcopy(model.state_dict()), 0
         else:
             since += 1
+        if checkpoint is not None:
+            _save_checkpoint(checkpoint, {"key": key, "epoch": epoch, "model": model.state_dict(),
+                                          "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                                          "rng": json.dumps(rng.bit_generator.state), "best": best,
+                                          "best_state": best_state, "since": since})
         elapsed = time.perf_counter() - started
         print(f"{label}: epoch {epoch} val {val:.3e} best {best:.3e} lr {opt.param_groups[0]['lr']:.0e} {elapsed:.0f} s",
               file=log, flush=True)
@@ -129,13 +153,39 @@ def fit(model: Codec, data: Data, lr: float, batch: int, max_epochs: int, patien
             stopped = "time_box"
             break
     model.load_state_dict(best_state)
-    return {"validation_loss": best, "epochs": epoch, "stopped": stopped}
+    return {"validation_loss": best, "epochs": epoch, "stopped": stopped,
+            "resumed_at_epoch": first - 1 if saved is not None else None}
+
+
+def _save_checkpoint(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)  # a sitting killed mid-write leaves the previous epoch's checkpoint
+
+
+def _load_checkpoint(path: Path | None, key: str, label: str, log) -> dict | None:
+    """Returns the checkpoint at path if it belongs to this fit (same key), else None (and says why)."""
+    if path is None or not path.exists():
+        return None
+    try:
+        saved = torch.load(path, weights_only=True)
+    except Exception as err:  # torch raises several types for a truncated or foreign file
+        print(f"{label}: checkpoint {path} unreadable ({type(err).__name__}), starting afresh", file=log, flush=True)
+        return None
+    if saved.get("key") != key:
+        print(f"{label}: checkpoint {path} is of another training, starting afresh", file=log, flush=True)
+        return None
+    print(f"{label}: resuming after epoch {saved['epoch']} (best {saved['best']:.3e})", file=log, flush=True)
+    return saved
 
 
 def arch_from(name: str, params: dict) -> Arch:
-    """Returns the architecture of a parameter set (fixed-horizon codecs are trained for H = 20)."""
+    """Returns the architecture of a codec name (`shred`, `shred-s`) and a parameter set (fixed-horizon codecs are
+    trained for H = 20)."""
     keys = {"layers", "activation", "inner", "outer"}
-    return Arch(name, **{k: v for k, v in params.items() if k in keys})
+    base, scaled = parse_name(name)
+    return Arch(base, scaled=scaled, **{k: v for k, v in params.items() if k in keys})
 
 
 def suggest(trial: optuna.Trial, name: str) -> dict:
@@ -156,8 +206,10 @@ def suggest(trial: optuna.Trial, name: str) -> dict:
 def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stderr, tag: str = "") -> dict:
     """Returns the best parameters of a time-boxed, resumable Optuna search (the paper's best tried first).
 
-    The study is named after the codec and `tag` (the data fingerprint), so new data start a new study.
+    The study is named after the codec and `tag` (the data fingerprint), so new data start a new study. A scaled
+    variant searches the grid of its architecture, in a study of its own.
     """
+    base, _ = parse_name(name)
     (work / "optuna").mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'optuna' / f'{name}.db').resolve()}"
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -168,11 +220,11 @@ def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stder
     small = Data(subsample(data.train, config.search_samples, config.seed), subsample(data.val, config.search_samples // 9,
                                                                                        config.seed))
     if not study.trials:
-        study.enqueue_trial(PAPER_BEST[name])
+        study.enqueue_trial(PAPER_BEST[base])
     done = len([t for t in study.trials if t.state.is_finished()])
 
     def objective(trial: optuna.Trial) -> float:
-        params = suggest(trial, name)
+        params = suggest(trial, base)
         model = Codec(arch_from(name, params))
 
         def report(val: float, epoch: int) -> None:
@@ -189,7 +241,7 @@ def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stder
         study.optimize(objective, n_trials=remaining, timeout=config.search_seconds, catch=(RuntimeError,))
     finished = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not finished:
-        return dict(PAPER_BEST[name])
+        return dict(PAPER_BEST[base])
     best = study.best_trial
     print(f"{name}: search best {best.value:.3e} with {best.params} after {len(study.trials)} trials", file=log, flush=True)
     return {**best.params, "search_trials": len(study.trials), "search_best": best.value}
@@ -203,18 +255,30 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
     horizons = horizons_for(name, plans)
     data = codec_data(name, plans, box_upper, config)
     started = time.perf_counter()
-    params = search(name, data, config, work, log, tag=fingerprint[:12])
+    partial = work / "checkpoints" / f"{name}.partial.pt"
+    params = _resumed_params(partial, fingerprint)
+    if params is None:  # a new training: its settings are kept beside its checkpoint, for the next sitting
+        if config.arch_from is not None and parse_name(name)[1]:
+            params = paper_codec_params(config.arch_from, name)
+        else:
+            params = search(name, data, config, work, log, tag=fingerprint[:12])
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        partial.with_suffix(".json").write_text(json.dumps({"data_fingerprint": fingerprint, "params": params}))
     arch = arch_from(name, params)
     model = Codec(arch)
+    key = json.dumps({"data": fingerprint, "arch": arch.to_dict(), "lr": params["lr"], "batch": params["batch"],
+                      "seed": config.seed}, sort_keys=True)
     res = fit(model, data, params["lr"], params["batch"], config.max_epochs, config.patience, config.train_seconds,
-              config.seed, f"{name} final", log)
-    (work / "checkpoints").mkdir(parents=True, exist_ok=True)
+              config.seed, f"{name} final", log, checkpoint=partial, key=key)
     torch.save(model.state_dict(), work / "checkpoints" / f"{name}.pt")  # intermediate artefact, never shipped
+    # The manifest's validation_loss is the plain MSE for every codec, comparable with the paper's; a scaled codec
+    # trains on, and stops early by, its relative error (training.validation_loss).
     record = {
-        "arch": arch.to_dict(), "validation_loss": res["validation_loss"], "horizons": horizons,
+        "arch": arch.to_dict(), "validation_loss": evaluate(model, data.val, objective=False), "horizons": horizons,
         "data_fingerprint": fingerprint, "box_upper": list(box_upper),
-        "training": {**res, "lr": params["lr"], "batch": params["batch"],
+        "training": {**res, "objective": "relative" if arch.scaled else "mse", "lr": params["lr"], "batch": params["batch"],
                      "search_trials": params.get("search_trials", 0), "search_best": params.get("search_best"),
+                     "settings_from": params.get("settings_from", "search"),
                      "train_sequences": {str(h): len(v) for h, v in data.train.items()},
                      "val_sequences": {str(h): len(v) for h, v in data.val.items()},
                      "max_epochs": config.max_epochs, "trial_epochs": config.trial_epochs,
@@ -222,14 +286,40 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
                      "seconds": round(time.perf_counter() - started, 1)},
     }
     (work / "checkpoints" / f"{name}.json").write_text(json.dumps(record, indent=2))
-    print(f"{name}: done, validation MSE {res['validation_loss']:.3e} ({res['stopped']} after {res['epochs']} epochs)",
+    print(f"{name}: done, validation MSE {record['validation_loss']:.3e} ({res['stopped']} after {res['epochs']} epochs)",
           file=log, flush=True)
     return record
 
 
+def paper_codec_params(models: Path, name: str) -> dict:
+    """Returns the settings of a scaled variant's paper codec (constructor, lr, batch) from its bundle in `models`;
+    raises ValueError if it has none."""
+    base = parse_name(name)[0]
+    path = models / base / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+        arch = {k: manifest["constructor"][k] for k in ("layers", "activation", "inner", "outer")}
+        return {**arch, "lr": float(manifest["training"]["lr"]), "batch": int(manifest["training"]["batch"]),
+                "search_trials": 0, "settings_from": str(path)}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{name}: no settings of {base} in {path} ({err})") from None
+
+
+def _resumed_params(partial: Path, fingerprint: str) -> dict | None:
+    """Returns the searched parameters of an unfinished final training on the same data, or None."""
+    meta = partial.with_suffix(".json")
+    if not (partial.exists() and meta.exists()):
+        return None
+    try:
+        saved = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return None
+    return saved["params"] if saved.get("data_fingerprint") == fingerprint else None
+
+
 def horizons_for(name: str, plans: dict[int, np.ndarray]) -> list[int]:
     """Returns the horizons a codec trains on: H = 20 for fixed-horizon codecs, all recorded ones otherwise."""
-    return [20] if name in FIXED_HORIZON else sorted(plans)
+    return [20] if parse_name(name)[0] in FIXED_HORIZON else sorted(plans)
 
 
 def codec_data(name: str, plans: dict[int, np.ndarray], box_upper: list[float], config: TrainConfig) -> Data:

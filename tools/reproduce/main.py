@@ -3,9 +3,10 @@
     dmpc reproduce table-h20 --scenarios 5          # quick look
     dmpc reproduce all                              # the paper's scale, then docs/RESULTS.md
 
-NAME is table-h20 | table-horizons | cdf-y | table-channel | figures | all. Runs that share everything but
-the scenario seed go through the batched engine together (dmpc.batch, up to BATCH_SCENARIOS at a
-time; each run equals its `dmpc simulate` run). Every finished batch's runs are appended to
+NAME is table-h20 | table-horizons | cdf-y | table-channel | figures | improved | all (`improved` runs
+nothing: it puts the paper-faithful and scale-equivariant codecs side by side into docs/RESULTS.md from
+the records). Runs that share everything but the scenario seed go through the batched engine together
+(dmpc.batch, up to BATCH_SCENARIOS at a time; each run equals its `dmpc simulate` run). Every finished batch's runs are appended to
 results/<NAME>/runs.jsonl at once, so a rerun continues where the last one stopped (a crash
 loses only the batches in flight). Tables are written as CSV and Markdown, figures as PNG.
 """
@@ -142,7 +143,8 @@ def jobs_for(name: str, scenarios: int | None, codecs: list[str] | None) -> list
     raise UsageError(f"dmpc reproduce: unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)} or all")
 
 
-VARIABLE_H = ("cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh")
+PAPER_VARIABLE_H = ("cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh")
+VARIABLE_H = PAPER_VARIABLE_H + tuple(f"{c}-s" for c in PAPER_VARIABLE_H)  # and their scaled variants (issue 14)
 _CODEC_CACHE: dict = {}
 
 
@@ -506,7 +508,7 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc reproduce`."""
     ap = argparse.ArgumentParser(prog="dmpc reproduce", description=__doc__.splitlines()[0])
-    ap.add_argument("name", help=" | ".join((*EXPERIMENTS, "figures", "all")))
+    ap.add_argument("name", help=" | ".join((*EXPERIMENTS, "figures", "improved", "all")))
     ap.add_argument("--scenarios", type=int, default=None, help="cap on scenarios per table cell (default: the paper's)")
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
     ap.add_argument("--agents", type=int, nargs="+", default=None, help="only these formation sizes N")

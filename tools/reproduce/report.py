@@ -37,9 +37,9 @@ from tools.reproduce.main import (
     PAPER_CHANNEL,
     PAPER_H20,
     PAPER_HORIZONS,
+    PAPER_VARIABLE_H,
     ROOT,
     T_END_S,
-    VARIABLE_H,
     full_scale_minutes,
     paper_scale_minutes,
     read_records,
@@ -77,30 +77,35 @@ def findings(records: dict[str, list[dict]]) -> list[str]:
         out.append(f"**H = 20, mean value function at T_end over all N** (ours): {ranking}.")
         paper = " < ".join(f"{c} ({v[0]:.1e})" for c, v in sorted(PAPER_H20.items(), key=lambda kv: kv[1][0]))
         out.append(f"The paper's order: {paper}.")
-        if "shred" in codecs and all(c in codecs for c in VARIABLE_H):
+        if "shred" in codecs and all(c in codecs for c in PAPER_VARIABLE_H):
             shred = _mean(h20, codec="shred")
-            best = min(VARIABLE_H, key=lambda c: _mean(h20, codec=c))
+            best = min(PAPER_VARIABLE_H, key=lambda c: _mean(h20, codec=c))
             verdict = "holds" if shred < _mean(h20, codec=best) else "does NOT hold"
             out.append(f"SHRED beats every variable-horizon codec at H = 20 ({verdict}, as in the paper): SHRED "
                        f"{shred:.1e}, best variable-H codec {best} {_mean(h20, codec=best):.1e} "
                        f"({_mean(h20, codec=best) / shred:.0f}x).")
-        learned = [c for c in ("shred", "ae", *VARIABLE_H) if c in codecs]
         linear = [c for c in ("dct10", "pca10") if c in codecs]
-        if learned and linear:
+        for family, learned in (("paper-faithful", [c for c in ("shred", "ae", *PAPER_VARIABLE_H) if c in codecs]),
+                                ("scale-equivariant (issue 14)", [c for c in codecs if c.endswith("-s")])):
+            if not (learned and linear):
+                continue
             best_learned = min(learned, key=lambda c: _mean(h20, codec=c))
             beat = [c for c in linear if _mean(h20, codec=c) < _mean(h20, codec=best_learned)]
+            against = f"the best {family} learned one, {best_learned} {_mean(h20, codec=best_learned):.1e}"
             if beat:
-                out.append("Linear baselines with the same 10 numbers beat every learned codec: "
-                           + ", ".join(f"{c} {_mean(h20, codec=c):.1e}" for c in beat)
-                           + f" against the best learned one, {best_learned} {_mean(h20, codec=best_learned):.1e}.")
+                out.append(f"Linear baselines with the same 10 numbers beat every {family} learned codec: "
+                           + ", ".join(f"{c} {_mean(h20, codec=c):.1e}" for c in beat) + f" against {against}.")
+            else:
+                out.append(f"No linear baseline beats {against}: "
+                           + ", ".join(f"{c} {_mean(h20, codec=c):.1e}" for c in linear) + ".")
     hor = records.get("table-horizons", [])
     if hor:
         ours, paper = [], []
         for h in sorted({r["horizon"] for r in hor}):
-            present = [c for c in VARIABLE_H if any(r["codec"] == c and r["horizon"] == h for r in hor)]
+            present = [c for c in PAPER_VARIABLE_H if any(r["codec"] == c and r["horizon"] == h for r in hor)]
             if present:
                 ours.append(f"H={h}: {min(present, key=lambda c: _mean(hor, codec=c, horizon=h))}")
-            cells = {c: PAPER_HORIZONS[(c, h)][0] for c in VARIABLE_H if (c, h) in PAPER_HORIZONS}
+            cells = {c: PAPER_HORIZONS[(c, h)][0] for c in PAPER_VARIABLE_H if (c, h) in PAPER_HORIZONS}
             if cells:
                 paper.append(f"H={h}: {min(cells, key=cells.get)}")
         if ours:
@@ -298,6 +303,7 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
             lines += ["The paper: no reduction reaches a y-error below 1e-9 m in 100 % of the runs, closely followed by "
                       "SHRED; SHRED's y-error is almost two orders of magnitude below the AE's; Cell LSTM and LSTMP barely "
                       "reach 1 mm.", ""]
+    lines += improved_section(records.get("table-h20", []), records.get("table-horizons", []))
     if "table-channel" in sections:
         lines += ["## The channel experiment on real processes (network namespaces, veth, tc tbf)", "", _netns(out_root), ""]
     lines += ["## Where and why we differ", ""] + [p + "\n" for p in discussion(records, models, out_root)]
@@ -317,6 +323,18 @@ def cli(argv: list[str]) -> int:
     if args.name == "figures":
         make_figures(Path(args.out), Path(args.docs), args.workers)
         insert_paper_figures(Path(args.docs))
+        return 0
+    if args.name == "improved":  # from the records only: nothing is run
+        docs = Path(args.docs)
+        lines = improved_section(reproduce.read_records(Path(args.out) / "table-h20" / "runs.jsonl"),
+                                 reproduce.read_records(Path(args.out) / "table-horizons" / "runs.jsonl"),
+                                 docs.read_text() if docs.exists() else "")
+        if not lines:
+            print("dmpc reproduce improved: no records of a scale-equivariant codec (<name>-s) in "
+                  f"{args.out}/table-h20 or table-horizons", file=sys.stderr)
+            return 2
+        insert_section(docs, IMPROVED_TITLE, lines)
+        print(f"improved: section in {docs}", file=sys.stderr)
         return 0
     sections = reproduce.run(args)
     if args.name == "all":
@@ -556,3 +574,102 @@ def insert_paper_figures(docs: Path) -> None:
             k += 1
             out += _paper_figures(name, docs)
     docs.write_text("\n".join(out) + "\n")
+
+
+IMPROVED_TITLE = "Paper-faithful and scale-equivariant codecs side by side (issue 14)"
+IMPROVED_TARGET = 1e-14  # issue 14: every scale-equivariant codec's mean final value at H = 20 at most this
+FFLH_H30_TARGET = 1e-10  # and lstm-fflh-s at H = 30 below this (the paper: 1.45e-5)
+
+
+def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "", scenarios: int = 20) -> list[str]:
+    """Returns the Markdown lines comparing each paper codec with its scale-equivariant variant (`<name>-s`): mean
+    final value per N at H = 20 (seeds below `scenarios`) and per H over N = 2..4, the paper's beside them, and the
+    issue's targets checked. A paper codec's cell without records comes from the table-h20 table in docs_text
+    (marked *)."""
+    improved = sorted({r["codec"] for r in h20 + horizons if r["codec"].endswith("-s")})
+    if not improved:
+        return []
+    h20 = [r for r in h20 if r["seed"] < scenarios]
+    documented = {(r[0], r[2]): r[4] for r in markdown_rows(docs_text, TITLES["table-h20"]) if len(r) > 4
+                  and isinstance(r[4], float)}
+    ns = list(T_END_S)
+    lines = [f"## {IMPROVED_TITLE}", "",
+             "Each paper codec and its variant that sends the plan's scale as an 11th number and rebuilds the zero plan "
+             f"as zero (docs/CODECS.md). Mean final value function at T_end, H = 20, {scenarios} scenarios per N (seeds "
+             f"0..{scenarios - 1}); the `all` column pools N as the paper's table does. `dmpc reproduce table-h20 "
+             f"--scenarios {scenarios}` and `dmpc reproduce table-horizons --scenarios {scenarios}`; this section: "
+             "`dmpc reproduce improved`.", "",
+             "| codec | " + " | ".join(f"N = {n}" for n in ns) + " | all N | paper, all N |",
+             "|---|" + "---|" * (len(ns) + 2)]
+    unmet, worse, missing, starred = [], [], [], False
+    for variant in (c for c in improved if any(r["codec"] == c for r in h20)):
+        base = variant.removesuffix("-s")
+        means: dict[str, dict[int, float]] = {}
+        for codec in (base, variant):
+            cells, pooled, means[codec] = [], [], {}
+            for n in ns:
+                vs = [r["final_cost"] for r in h20 if r["codec"] == codec and r["agents"] == n]
+                if vs:
+                    means[codec][n] = float(np.mean(vs))
+                    cells.append(f"{means[codec][n]:.2e}")
+                    pooled += vs
+                elif (codec, n) in documented:
+                    means[codec][n] = documented[(codec, n)]
+                    cells.append(f"{documented[(codec, n)]:.2e}*")
+                    starred = True
+                else:
+                    cells.append("-")
+            if len(pooled) == scenarios * len(ns):
+                mean = f"{np.mean(pooled):.2e}"
+            elif (codec, "all") in documented and not pooled:
+                mean, starred = f"{documented[(codec, 'all')]:.2e}*", True
+            else:
+                mean = "-"
+            paper = f"{PAPER_H20[codec][0]:.2e}" if codec in PAPER_H20 else "-"
+            lines.append(f"| {codec} | " + " | ".join(cells) + f" | {mean} | {paper} |")
+            if codec == variant:
+                if len(pooled) < scenarios * len(ns):
+                    missing.append(variant)
+                elif np.mean(pooled) > IMPROVED_TARGET:
+                    unmet.append(variant)
+        worse += [f"{variant} at N = {n}" for n, v in means[variant].items() if v > means[base].get(n, np.inf)]
+    if starred:
+        lines += ["", "\\* from the table-h20 table above (its records are not in this run)."]
+    lines += ["", f"Targets of issue 14 at H = 20: every scale-equivariant codec's mean at most {IMPROVED_TARGET:.0e}: "
+              + ("NOT met by " + ", ".join(unmet) if unmet else "met" if not missing else "so far met")
+              + (f" (not every N measured yet for {', '.join(missing)})" if missing else "")
+              + "; none worse than its paper-faithful counterpart at any N measured: "
+              + ("met" if not worse else "NOT met: " + ", ".join(worse)) + "."]
+    variable = [c for c in improved if any(r["codec"] == c for r in horizons)]
+    if variable:
+        hs = sorted({r["horizon"] for r in horizons})
+        lines += ["", "Variable-horizon codecs over H (mean over N = 2..4, the scenarios of table-horizons):", "",
+                  "| codec | " + " | ".join(f"H = {h}" for h in hs) + " |", "|---|" + "---|" * len(hs)]
+        for variant in variable:
+            base = variant.removesuffix("-s")
+            lines.append(f"| {base} (paper) | " + " | ".join(
+                f"{PAPER_HORIZONS[(base, h)][0]:.2e}" if PAPER_HORIZONS.get((base, h), (None,))[0] else "-" for h in hs)
+                + " |")
+            for codec in (base, variant):
+                lines.append(f"| {codec} | " + " | ".join(
+                    f"{_mean(horizons, codec=codec, horizon=h):.2e}"
+                    if any(r["codec"] == codec and r["horizon"] == h for r in horizons) else "-" for h in hs) + " |")
+        if "lstm-fflh-s" in variable and any(r["codec"] == "lstm-fflh-s" and r["horizon"] == 30 for r in horizons):
+            at30 = _mean(horizons, codec="lstm-fflh-s", horizon=30)
+            lines += ["", f"Target of issue 14: lstm-fflh-s below {FFLH_H30_TARGET:.0e} at H = 30: {at30:.2e}, "
+                      + ("met" if at30 < FFLH_H30_TARGET else "NOT met") + " (the paper's LSTM+FFLH: 1.45e-05)."]
+    return lines + [""]
+
+
+def insert_section(docs: Path, title: str, lines: list[str], before: str = "## Where and why we differ") -> None:
+    """Puts a section (lines starting with `## title`) into docs in place of an earlier one, else before `before`."""
+    text = docs.read_text().splitlines() if docs.exists() else []
+    head = f"## {title}"
+    if head in text:
+        start = text.index(head)
+        end = next((k for k in range(start + 1, len(text)) if text[k].startswith("## ")), len(text))
+        text[start:end] = lines
+    else:
+        at = text.index(before) if before in text else len(text)
+        text[at:at] = lines
+    docs.write_text("\n".join(text) + "\n")
