@@ -39,6 +39,7 @@ def test_names_map_to_an_architecture_and_a_flag():
     assert parse_name("dct10-s") == ("dct10-s", False)  # not a learned architecture: left alone
     arch = Arch("shred", scaled=True)
     assert arch.codec_name == "shred-s" and arch.latent_size == 11 and Arch("shred").latent_size == 10
+    assert arch.to_dict()["scaled"] and "scaled" not in Arch("shred").to_dict()  # paper codecs' manifests unchanged
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -74,8 +74,12 @@ class Arch:
         return 2 if self.name == "lstmp" else 0
 
     def to_dict(self) -> dict:
-        """Returns the constructor arguments as a JSON-ready dict."""
-        return asdict(self)
+        """Returns the constructor arguments as a JSON-ready dict (`scaled` only for a scaled variant, so that a paper
+        codec's constructor reads as it did before the variants existed)."""
+        args = asdict(self)
+        if not self.scaled:
+            del args["scaled"]
+        return args
 
 
 class StackedCell(nn.Module):
