@@ -112,3 +112,15 @@ def test_training_minimises_the_relative_error():
 def test_the_zero_anchor_is_refused_for_a_scaled_codec():
     with pytest.raises(ValueError, match="no anchor needed"):
         anchor_zero(Codec(Arch("shred", scaled=True)))
+
+
+def test_the_bench_compares_each_variant_with_its_paper_codec_at_the_same_horizon():
+    from services.codec_trainer.bench import variant_ratios
+
+    lines = variant_ratios({("shred", 20): 10.0, ("shred-s", 20): 11.0, ("lstmp", 25): 20.0, ("lstmp-s", 25): 50.0,
+                            ("ae-s", 20): 9.0})
+    assert lines[1].startswith("Decode at batch 1 of the scale-equivariant variants")
+    assert "- lstmp-s: 50.0 us at H = 25 = 2.50x lstmp's 20.0 us; target 1.2x NOT met" in lines
+    assert "- shred-s: 11.0 us at H = 20 = 1.10x shred's 10.0 us; target 1.2x met" in lines
+    assert not any("ae-s" in line for line in lines)  # no paper codec measured beside it
+    assert variant_ratios({("shred", 20): 10.0}) == []

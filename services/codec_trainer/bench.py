@@ -77,10 +77,8 @@ def targets(decode_us: dict[tuple[str, int], float]) -> list[str]:
         met = [t for t, ok in (("2x SHRED", us <= 2 * shred), ("100 us", us <= 100)) if ok]
         lines.append(f"- {name}: {us:.1f} us at H = 25 = {us / shred:.1f}x SHRED's {shred:.1f} us; "
                      f"target{'s' if len(met) != 1 else ''} met: {', '.join(met) or 'none'}")
-    if lines:
-        lines = ["", "Decode at batch 1 against the targets (how the graphs are built and why the relu-FFL decoders stay "
-                 "above 2x: services/codec_trainer/export.py and docs/CODECS.md):", ""] + lines
-    return lines
+    return _titled("Decode at batch 1 against the targets (how the graphs are built and why the relu-FFL decoders "
+                   "stay above 2x: services/codec_trainer/export.py and docs/CODECS.md):", lines)
 
 
 # An improved (scaled) codec's decode may cost at most this multiple of its paper codec's (issue 14).
@@ -97,10 +95,13 @@ def variant_ratios(decode_us: dict[tuple[str, int], float]) -> list[str]:
         ratio = us / base
         lines.append(f"- {name}: {us:.1f} us at H = {horizon} = {ratio:.2f}x {name[:-2]}'s {base:.1f} us; "
                      f"target {VARIANT_LIMIT}x {'met' if ratio <= VARIANT_LIMIT else 'NOT met'}")
-    if lines:
-        lines = ["", "Decode at batch 1 of the scale-equivariant variants against their paper codecs (the same graph "
-                 "and two or three nodes more: services/codec_trainer/export.py):", ""] + lines
-    return lines
+    return _titled("Decode at batch 1 of the scale-equivariant variants against their paper codecs (the same graph "
+                   "and two or three nodes more: services/codec_trainer/export.py):", lines)
+
+
+def _titled(title: str, lines: list[str]) -> list[str]:
+    """Returns lines under a paragraph title (nothing when there are no lines)."""
+    return ["", title, "", *lines] if lines else []
 
 
 def main(argv: list[str] | None = None) -> int:
