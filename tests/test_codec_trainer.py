@@ -230,3 +230,10 @@ def test_a_scaled_variant_can_take_its_paper_codecs_settings_instead_of_a_search
     record = train_codec("lstmp-s", {20: plans(100, 20)}, "fp", [1.0, 1.0], config, tmp_path / "work")
     assert record["arch"]["layers"] == 1 and record["arch"]["scaled"] and record["training"]["batch"] == 64
     assert record["training"]["search_trials"] == 0 and not (tmp_path / "work" / "optuna").exists()
+
+
+def test_the_manifest_records_the_builds_own_time_boxes_not_the_exports_flags():
+    config = trainer_main.BuildConfig()  # the export's flags: the default 420 s box
+    training = {"train_seconds": 600.0, "max_epochs": 200, "search_seconds": 180.0, "trial_epochs": 4}
+    assert trainer_main.scaled(config, training)["final"]["seconds"] == 600.0
+    assert trainer_main.scaled(config)["final"]["seconds"] == config.train.train_seconds == 420.0

@@ -90,14 +90,17 @@ def build(config: BuildConfig) -> dict:
     return manifests
 
 
-def scaled(config: BuildConfig) -> dict:
-    """Returns what this build scaled down from the paper (stored in every manifest)."""
-    r, t = config.record, config.train
+def scaled(config: BuildConfig, training: dict | None = None) -> dict:
+    """Returns what this build scaled down from the paper (stored in every manifest). `training` is a codec's
+    training record: its own time boxes and epochs win over the config's, so that `dmpc train export` with other
+    flags than the build's records what the build did."""
+    r, t, done = config.record, config.train, training or {}
     return {"paper": PAPER, "quick": config.quick, "recording": r.settings(),
             "samples_main": t.samples_main, "samples_per_extra_horizon": t.samples_per_extra_horizon,
-            "search": {"trials": t.trials, "trial_epochs": t.trial_epochs, "search_samples": t.search_samples,
-                       "seconds": t.search_seconds},
-            "final": {"max_epochs": t.max_epochs, "patience": t.patience, "seconds": t.train_seconds}}
+            "search": {"trials": t.trials, "trial_epochs": done.get("trial_epochs", t.trial_epochs),
+                       "search_samples": t.search_samples, "seconds": done.get("search_seconds", t.search_seconds)},
+            "final": {"max_epochs": done.get("max_epochs", t.max_epochs), "patience": t.patience,
+                      "seconds": done.get("train_seconds", t.train_seconds)}}
 
 
 def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]) -> dict:
@@ -117,7 +120,7 @@ def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]
         rec = json.loads((ck / f"{name}.json").read_text())
         model = Codec(Arch(**rec["arch"]))
         model.load_state_dict(torch.load(ck / f"{name}.pt", weights_only=True))
-        rec["training"] = {**rec["training"], "scaled": scaled(config)}
+        rec["training"] = {**rec["training"], "scaled": scaled(config, rec["training"])}
         try:
             m = export(model, config.out / name, rec, held_out(name, plans, box_upper, config.train),
                        config.train.max_horizon, config.train.min_horizon, config.train.long_horizon)
