@@ -164,7 +164,8 @@ def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative:
             err = rebuilt - x
             if relative:
                 scale = np.abs(x).max(axis=(1, 2), keepdims=True)
-                err = err[scale[:, 0, 0] > 0] / scale[scale[:, 0, 0] > 0]
+                nonzero = scale[:, 0, 0] > 0
+                err = err[nonzero] / scale[nonzero]
             cells.append(f"{np.mean(err ** 2):.2e}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -119,10 +119,8 @@ def fit(model: Codec, data: Data, lr: float, batch: int, max_epochs: int, patien
         rng.bit_generator.state = json.loads(saved["rng"])
         best, best_state, since, first = saved["best"], saved["best_state"], saved["since"], saved["epoch"] + 1
         epoch = saved["epoch"]
-        if since >= patience or epoch >= max_epochs:  # the last sitting ended with the training
-            model.load_state_dict(best_state)
-            return {"validation_loss": best, "epochs": epoch, "resumed_at_epoch": epoch,
-                    "stopped": "early_stopping" if since >= patience else "max_epochs"}
+        if since >= patience:  # the last sitting ended with the training (max_epochs: the range below is empty)
+            stopped, first = "early_stopping", max_epochs + 1
     for epoch in range(first, max_epochs + 1):
         model.train()
         for x in _batches(data.train, batch, rng):
@@ -154,7 +152,7 @@ def fit(model: Codec, data: Data, lr: float, batch: int, max_epochs: int, patien
             break
     model.load_state_dict(best_state)
     return {"validation_loss": best, "epochs": epoch, "stopped": stopped,
-            "resumed_at_epoch": first - 1 if saved is not None else None}
+            "resumed_at_epoch": saved["epoch"] if saved is not None else None}
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
