@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: setup demo simulate test lint bench models models-quick schemas swarm images e2e secrets reproduce system-deps clean \
+.PHONY: setup demo simulate test lint bench models models-paper models-quick schemas swarm images e2e secrets reproduce system-deps clean \
 	pi-image pi-image-test
 
 setup: $(STAMP)
@@ -41,6 +41,11 @@ bench: setup
 
 models: setup
 	nice -n 5 $(VENV)/bin/dmpc train build --out models
+
+# The paper's scale (2000 + 5 x 200 scenarios, every sequence, up to 200 epochs): one sitting of at most an hour per
+# codec each time; run it again until every codec's training says early_stop or max_epochs, then copy the bundles.
+models-paper: setup
+	nice -n 5 $(VENV)/bin/dmpc train build --paper-scale --out build/models-paper
 
 models-quick: setup
 	$(VENV)/bin/dmpc train build --quick --out build/models-quick

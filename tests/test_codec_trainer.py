@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -96,6 +97,20 @@ def test_export_refuses_a_graph_that_differs_from_torch(tmp_path, monkeypatch):
     assert not (tmp_path / "shred" / "manifest.json").exists()
 
 
+def test_parity_admits_a_kernel_within_float32_rounding_of_the_exact_model_and_nothing_more():
+    from services.codec_trainer.export import float32_budget, parity_passes
+
+    one_layer = float32_budget(Arch("lstmp", layers=1), 25)
+    assert float32_budget(Arch("lstmp", layers=2), 25) == 2 * one_layer  # per cell and layer
+    assert float32_budget(Arch("shred", layers=1), 20) < float32_budget(Arch("cell-lstm", layers=1), 20)  # no decoder recurrence
+    # the shipped one-layer lstmp-s: onnxruntime 1.9e-5 from torch float32 (noise 2.6e-6), 2.2e-5 from float64
+    kernel = {"scaled": 1.9e-5, "torch_float32_noise": 2.6e-6, "ort_float64_error": 2.2e-5}
+    assert parity_passes(kernel, 1e-5, one_layer)
+    assert not parity_passes({**kernel, "ort_float64_error": 1e-3}, 1e-5, one_layer)  # a graph bug stays refused
+    assert not parity_passes({"scaled": 1.9e-5, "torch_float32_noise": 2.6e-6}, 1e-5, one_layer)  # no float64 check
+    assert parity_passes({"scaled": 4e-6, "torch_float32_noise": 1e-7, "ort_float64_error": 1.0}, 1e-5, one_layer)
+
+
 def test_manifest_records_what_rebuilds_the_codec(tmp_path):
     model = Codec(Arch("lstmp"))
     m = export(model, tmp_path / "lstmp", {"horizons": [20, 21], "validation_loss": 0.5, "data_fingerprint": "abc"},
@@ -126,6 +141,58 @@ def test_recording_one_short_scenario_and_its_fingerprint(tmp_path):
                         **arrays)
     with pytest.raises(ValueError, match="fingerprint"):
         load(tmp_path / "q.npz")
+
+
+def test_a_recording_stopped_part_way_goes_on_with_the_scenarios_it_has_not_got(tmp_path):
+    from services.codec_trainer.config import RecordConfig
+    from services.codec_trainer.record import record
+
+    config = RecordConfig(scenarios_main=2, scenarios_per_extra_horizon=0, extra_horizons=(), duration_s=1.0, workers=1)
+    parts = tmp_path / "plans.parts"
+    parts.mkdir()
+    (parts / "settings.json").write_text(json.dumps(config.settings()))
+    kept = np.full((16, 20, 2), 0.25, np.float32)  # a scenario of an earlier sitting, told apart by its values
+    np.save(parts / "h20_s1.npy", kept)
+    log = io.StringIO()
+    record(config, tmp_path / "plans.npz", log=log)
+    plans, _, _ = load(tmp_path / "plans.npz")
+    assert "resuming with 1 of 2" in log.getvalue() and "1/1 scenarios" in log.getvalue()
+    assert np.array_equal(plans[20][16:], kept) and not np.array_equal(plans[20][:16], kept[:16])
+    assert not parts.exists()  # done: the parts are gone
+    parts.mkdir()
+    (parts / "settings.json").write_text(json.dumps({**config.settings(), "duration_s": 2.0}))
+    np.save(parts / "h20_s1.npy", kept)  # recorded with other settings: not used
+    log = io.StringIO()
+    record(config, tmp_path / "plans.npz", log=log)
+    assert "resuming" not in log.getvalue() and not np.array_equal(load(tmp_path / "plans.npz")[0][20][16:], kept)
+
+
+def test_stitched_sequences_join_two_plans_of_one_scenario_k_steps_apart():
+    from services.codec_trainer.train import stitch, stitch_pairs
+
+    seeds = np.repeat([7, 9], 8)  # two scenarios of 4 steps x 2 candidates
+    pairs = stitch_pairs(seeds, candidates=2, steps=1)
+    assert len(pairs) == 2 * 3 * 2  # steps 0..2 of each scenario, both candidates; step 3 has no later plan
+    assert np.all(seeds[pairs[:, 0]] == seeds[pairs[:, 1]]) and np.all(pairs[:, 1] % 2 == 1)  # the kept candidate
+    assert np.all(pairs[:, 1] // 2 == pairs[:, 0] // 2 + 1)
+    plans = np.repeat(np.arange(16, dtype=np.float32)[:, None, None], 25, axis=1).repeat(2, axis=2)  # row r: all r
+    plans[:, -1] += 0.5  # the last step of each plan is told apart
+    x = stitch(plans, pairs, 27)
+    assert x.shape == (len(pairs), 27, 2)
+    assert np.all(x[:, :25, 0] == plans[pairs[:, 0], :, 0]) and np.all(x[:, 25:, 0] == plans[pairs[:, 1], 23:, 0])
+
+
+def test_stitched_training_sequences_use_no_row_of_their_sources_validation_split():
+    from services.codec_trainer.train import split_data, stitch_pairs
+
+    seeds = np.repeat(np.arange(20), 40)  # 20 scenarios x 10 steps x 4 candidates
+    plans = {25: np.repeat(np.arange(800, dtype=np.float32)[:, None, None], 25, axis=1).repeat(2, axis=2)}
+    data = split_data(plans, np.ones(2, np.float32), [25], {25: 400, 28: 10_000}, 0,
+                      {28: (25, stitch_pairs(seeds, 4, 3))})
+    held = set(data.val[25][:, 0, 0].astype(int))
+    used = set(data.train[28][:, 0, 0].astype(int)) | set(data.train[28][:, -1, 0].astype(int))
+    assert held and used and not held & used
+    assert set(data.train) == {25, 28} and len(data.train[28]) > 100
 
 
 def test_fit_lowers_the_loss_and_restores_the_best_weights():
@@ -200,6 +267,24 @@ def test_cli_bad_input_is_one_line_and_exit_2(capsys):
     assert trainer_main.train_cli(["build", "--quick", "--signing-key", "/nonexistent/codec-signing.key"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 4 and all("Traceback" not in line for line in err) and "signing-key" in err[-1]
+    assert trainer_main.train_cli(["record", "--horizons", "26,thirty", "--out", "/nonexistent/p.npz"]) == 2
+    assert "--horizons" in capsys.readouterr().err
+
+
+def test_a_recording_of_longer_horizons_is_a_test_set_of_its_own(tmp_path):
+    from services.codec_trainer.evaluate import validation_mse
+
+    rng = np.random.default_rng(0)
+    arrays = {"h20": rng.uniform(-1, 1, (8, 20, 2)).astype(np.float32), "seeds_h20": np.arange(8),
+              "h26": rng.uniform(-1, 1, (8, 26, 2)).astype(np.float32), "seeds_h26": np.arange(8)}
+    settings = {"main_horizon": 20, "extra_horizons": [26]}
+    np.savez_compressed(tmp_path / "long.npz", fingerprint=np.array(fingerprint(arrays, settings)),
+                        settings=np.array(json.dumps(settings)), **arrays)
+    table = validation_mse(tmp_path, ["none", "dct10"], relative=True, plans_file=tmp_path / "long.npz")
+    header, _, none, dct = table.splitlines()
+    assert header == "| codec | MSE H=26 |"  # the extra horizons only: H = 20 is the training's
+    assert none == "| none | 0.00e+00 |"
+    assert float(dct.split("|")[2]) > 1e-3  # ten coefficients of white noise lose most of it
 
 
 def test_codecs_cli_lists_json(capsys, tmp_path):
@@ -207,6 +292,26 @@ def test_codecs_cli_lists_json(capsys, tmp_path):
     rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
     assert rows["f16"]["wire_bytes_h20"] == 80 and rows["dct10"]["wire_bytes_h20"] == 40
     assert rows["shred"]["status"] == "unavailable"  # nothing in the empty folder
+
+
+def test_the_paper_scale_build_records_and_uses_what_the_paper_did():
+    from services.codec_trainer.main import _build_config
+
+    config = _build_config(_args(paper_scale=True, train_seconds=900.0, stitch_to=30))
+    assert (config.record.scenarios_main, config.record.scenarios_per_extra_horizon) == (2000, 200)
+    assert config.record.extra_horizons == (21, 22, 23, 24, 25) and config.train.max_epochs == 200
+    assert config.train.samples_main == 2000 * 800 and config.train.train_seconds == 900.0  # every sequence; a sitting
+    assert config.train.stitch_to == 30 and config.work.name == "codec_trainer-paper"
+    assert trainer_main.train_cli(["build", "--quick", "--paper-scale"]) == 2
+
+
+def _args(**given):
+    import argparse
+
+    names = ("out", "work", "quick", "paper_scale", "codecs", "max_horizon", "long_horizon", "search_seconds",
+             "train_seconds", "trials", "arch_from", "stitch_to")
+    return argparse.Namespace(**{"out": "models", **{n: None for n in names if n != "out"}, "quick": False,
+                                 "paper_scale": False, **given})
 
 
 def test_quick_build_config_is_small():

@@ -18,6 +18,7 @@ from dmpc.formation import InputBox
 from dmpc.onnx_codec import LEARNED, SCALED, OnnxCodec
 
 torch = pytest.importorskip("torch")
+from services.codec_trainer.export import parity_passes  # noqa: E402
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models"
 
@@ -221,7 +222,7 @@ def test_unknown_bundle_folder_is_a_codec_error(tmp_path):
 def test_shipped_codecs_reconstruct_controller_like_plans(name):
     codec = make_codec(name, models_dir=SHIPPED)
     manifest = json.loads((SHIPPED / name / "manifest.json").read_text())
-    assert manifest["parity"]["scaled"] <= max(1e-5, 2 * manifest["parity"]["torch_float32_noise"])
+    assert parity_passes(manifest["parity"], 1e-5, manifest["parity"].get("float32_budget", 0.0))
     assert manifest["latent_size"] == 10
     plans = controller_plans()
     mse = np.mean((codec.decode(codec.encode(plans), 20) - plans) ** 2)
@@ -233,7 +234,7 @@ def test_shipped_scaled_codecs_are_scale_equivariant_and_rebuild_zero(name):
     codec = make_codec(name, models_dir=SHIPPED)
     manifest = json.loads((SHIPPED / name / "manifest.json").read_text())
     assert manifest["latent_size"] == 11 == codec.latent_size(20) and manifest["name"] == name
-    assert manifest["parity"]["scaled"] <= max(1e-5, 2 * manifest["parity"]["torch_float32_noise"])
+    assert parity_passes(manifest["parity"], 1e-5, manifest["parity"].get("float32_budget", 0.0))
     plans = controller_plans()
     big = plans[np.abs(plans).max(axis=(1, 2)) > 0.1]
     rebuilt = codec.decode(codec.encode(big), 20)

@@ -55,8 +55,13 @@ def test_cdf_figure_has_no_defects_with_every_codec_and_horizon():
     by_codec = {(c, 20): list(10.0 ** rng.uniform(-12, -2, 20)) for c in CODECS}
     by_codec |= {(c, h): list(10.0 ** rng.uniform(-12, -2, 20)) for c in VARIABLE_H for h in HORIZONS if h != 20}
     fig = cdf_figure(by_codec)
-    assert len(fig.axes[1].get_legend().get_texts()) <= len(VARIABLE_H) + len(HORIZONS)  # codecs + H, not codecs x H
+    paper, variants = ([t.get_text() for t in ax.get_legend().get_texts()] for ax in fig.axes[1:])
+    assert len(paper) == len(variants) == len(VARIABLE_H) // 2 + len(HORIZONS)  # codecs + H, not codecs x H
+    assert "lstm-fflh" in paper and "lstm-fflh-s" in variants and not set(paper) & {"lstm-fflh-s", "cell-lstm-s"}
     assert figure_defects(fig) == []
+    plt.close(fig)
+    fig = cdf_figure({k: v for k, v in by_codec.items() if not k[0].endswith("-s")})
+    assert len(fig.axes) == 2  # no variant records: no empty third panel
     plt.close(fig)
 
 

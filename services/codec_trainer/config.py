@@ -62,6 +62,9 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, ge=0)
     min_horizon: int = Field(18, ge=2, description="smallest H the variable-horizon decoders accept")
     max_horizon: int = Field(25, ge=2, description="decoder unrolled to this H (the trained range's end)")
+    stitch_to: int = Field(0, ge=0, description="variable-horizon codecs also train on H = the longest recorded + 1 "
+                           ".. stitch_to: a recorded plan followed by the tail of the same scenario's plan k steps "
+                           "later (train.stitch_pairs; no new recording); 0: the recorded horizons only (the paper)")
     long_horizon: int = Field(30, ge=0, description="a second decoder unrolled to this H serves max_horizon+1.."
                               "long_horizon (the paper tests up to 30); 0: none")
     arch_from: Path | None = Field(None, description="a models folder: each scaled variant (<name>-s) takes its paper "
@@ -100,6 +103,18 @@ class BuildConfig(BaseModel):
                    train=TrainConfig(codecs=NAMES + ("shred-s", "lstm-fflh-s"),  # a scaled FNN and LSTM decoder
                                      samples_main=2000, samples_per_extra_horizon=200, search_samples=600, max_epochs=3,
                                      trial_epochs=1, patience=2, trials=1, search_seconds=20, train_seconds=30))
+
+
+def paper_scale_config(out: Path, work: Path, sitting_seconds: float = 3600.0) -> BuildConfig:
+    """Returns the paper's scale (section 4): 2000 H = 20 scenarios and 200 per H = 21..25, every recorded sequence
+    used, at most 200 epochs, stopped by the validation loss rather than a time box. Each call trains every codec
+    for one sitting of `sitting_seconds` and the next goes on after its last epoch (`make models-paper`)."""
+    return BuildConfig(out=out, work=work,
+                       record=RecordConfig(scenarios_main=PAPER["scenarios_main"],
+                                           scenarios_per_extra_horizon=PAPER["scenarios_per_extra_horizon"]),
+                       train=TrainConfig(samples_main=PAPER["scenarios_main"] * 800,  # 200 steps x 4 candidates
+                                         samples_per_extra_horizon=PAPER["scenarios_per_extra_horizon"] * 800,
+                                         max_epochs=PAPER["max_epochs"], train_seconds=sitting_seconds))
 
 
 class CodecTrainerConfig(ConnectionSettings):

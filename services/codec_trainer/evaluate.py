@@ -4,6 +4,7 @@
     python -m services.codec_trainer.evaluate --table          # Markdown tables from the stored runs
     python -m services.codec_trainer.evaluate --val-mse        # reconstruction MSE on the validation split
     python -m services.codec_trainer.evaluate --val-mse --relative   # the same, each plan's error / its max |u|
+    python -m services.codec_trainer.evaluate --val-mse --relative --plans build/generalisation/plans-h26-30.npz
 
 Each run is `dmpc.closed_loop.simulate(test_scenario(N, seed), H = 20, p_bar = 3, 200 s, kinematic
 plant, ideal channel)`; results are appended to a JSON-lines file, one line per run, so an
@@ -137,17 +138,23 @@ def table(path: Path, policy: str = "sender-exact") -> str:
     return "\n".join(lines)
 
 
-def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative: bool = False) -> str:
+def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative: bool = False,
+                   plans_file: Path | None = None) -> str:
     """Returns a Markdown table of each codec's MSE (plans / box) on the build's validation split, per H; relative:
     each plan's error divided by its scale max |u| first (the zero plans left out), what decides the closed loop
-    near the goal, where the plans shrink."""
+    near the goal, where the plans shrink. plans_file: every plan of that recording instead (`dmpc train record
+    --horizons 26,...,30`: horizons beyond the training range), per H other than the main one."""
     from dmpc.codec import CodecError, make_codec
     from services.codec_trainer.config import TrainConfig
     from services.codec_trainer.record import load
     from services.codec_trainer.train import codec_data
 
-    plans, _, _ = load(work / "plans.npz")
-    val = codec_data("lstm-fflh", plans, [1.0, 1.0], TrainConfig()).val  # the same split for every codec
+    if plans_file is not None:
+        plans, _, settings = load(plans_file)
+        val = {h: v for h, v in plans.items() if h != settings.get("main_horizon")}
+    else:
+        plans, _, _ = load(work / "plans.npz")
+        val = codec_data("lstm-fflh", plans, [1.0, 1.0], TrainConfig()).val  # the same split for every codec
     lines = ["| codec | " + " | ".join(f"MSE H={h}" for h in sorted(val)) + " |", "|---|" + "---|" * len(val)]
     for name in codecs:
         cells = []
@@ -187,12 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-mse", action="store_true", help="print the validation-split MSE per codec and exit")
     p.add_argument("--relative", action="store_true", help="with --val-mse: the error relative to each plan's scale")
     p.add_argument("--work", type=Path, default=Path("build/codec_trainer"), help="the build's work folder")
+    p.add_argument("--plans", type=Path, default=None, help="with --val-mse: a recording to test on instead of the "
+                   "validation split (its extra horizons)")
     args = p.parse_args(argv)
     if args.table:
         print(table(args.results))
         return 0
     if args.val_mse:
-        print(validation_mse(args.work, args.codecs.split(","), relative=args.relative))
+        print(validation_mse(args.work, args.codecs.split(","), relative=args.relative, plans_file=args.plans))
         return 0
     study(args.codecs.split(","), [int(n) for n in args.agents.split(",")], args.seeds, args.policies.split(","),
           args.duration_s, args.horizon, args.workers, args.results)

@@ -40,6 +40,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import platform
 from pathlib import Path
 
@@ -51,7 +52,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from dmpc.onnx_codec import session
 from schemas.codec import WEIGHTS_FILE
-from services.codec_trainer.models import FIXED_HORIZON, LATENT, SCALE_FLOOR, Codec
+from services.codec_trainer.models import FIXED_HORIZON, LATENT, SCALE_FLOOR, Arch, Codec
 
 OPSET = 17
 _ONNX_ACT = {"tanh": "Tanh", "relu": "Relu", "leaky_relu": "LeakyRelu", "identity": None}
@@ -389,11 +390,13 @@ def parity_report(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelPro
 
     `scaled` is max |ort - torch| / max(1, |torch|): absolute for plans (normalised, |u| <= 1) and
     relative for large latents (an LSTM cell state of 20 has a float32 spacing of 2e-6).
-    `torch_float32_noise` is how far torch's own float32 result is from the same model in float64.
+    `torch_float32_noise` is how far torch's own float32 result is from the same model in float64, and
+    `ort_float64_error` how far onnxruntime's is (scaled alike): the exact model is the reference of both.
     decode_horizon: decode every latent to this H instead of its plan's (the long decoder, H beyond the data).
     """
     enc, dec = session(encoder.SerializeToString()), session(decoder.SerializeToString())
-    out = {"latent_max_abs": 0.0, "plan_max_abs": 0.0, "scaled": 0.0, "torch_float32_noise": 0.0}
+    out = {"latent_max_abs": 0.0, "plan_max_abs": 0.0, "scaled": 0.0, "torch_float32_noise": 0.0,
+           "ort_float64_error": 0.0}
     model.eval()
     exact = copy.deepcopy(model).double()  # the same model in float64: its float32 rounding floor
     for plan_horizon, plans in data.items():
@@ -412,9 +415,13 @@ def parity_report(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelPro
         y_o = y_o if model.arch.name in FIXED_HORIZON else y_o[:, :horizon][:, ::-1]
         out["latent_max_abs"] = max(out["latent_max_abs"], float(np.max(np.abs(z_o - z_t))))
         out["plan_max_abs"] = max(out["plan_max_abs"], float(np.max(np.abs(y_o - y_t))))
-        for got, ref in ((z_o, z_t), (y_o, y_t)):
-            out["scaled"] = max(out["scaled"], float(np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref)))))
+        out["scaled"] = max(out["scaled"], _scaled_gap(z_o, z_t), _scaled_gap(y_o, y_t))
+        out["ort_float64_error"] = max(out["ort_float64_error"], _scaled_gap(z_o, z_64), _scaled_gap(y_o, y_64))
     return out
+
+
+def _scaled_gap(got: np.ndarray, ref: np.ndarray) -> float:
+    return float(np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref))))
 
 
 def parity(model: Codec, encoder: onnx.ModelProto, decoder: onnx.ModelProto, data: dict[int, np.ndarray]) -> float:
@@ -442,6 +449,32 @@ def _parity_limit(report: dict, tolerance: float) -> float:
     return max(tolerance, 2.0 * report["torch_float32_noise"])
 
 
+def float32_budget(arch: Arch, steps: int) -> float:
+    """Returns the first-order float32 rounding budget of `steps` encoder plus decoder LSTM cells per layer.
+
+    Each rounded operation adds at most u = 2^-24 relative error, a dot product of k terms at most gamma_k ~ k u
+    (Higham, Accuracy and Stability of Numerical Algorithms, 2nd ed., 2002, sections 2.2 and 3.1). One cell rounds
+    its gates' pre-activations (k = input + recurrent state + the two bias vectors of ONNX's LSTM), the cell update
+    f c + i g, tanh (c) and o tanh (c) (4 more), and LSTMP's projection (k = hidden); a contracting recurrence
+    passes each cell's error on at most once. Not counted: the error of the kernels' tanh and sigmoid
+    approximations. A fixed-horizon decoder (SHRED, AE) has no recurrence: the budget is the encoder's. An export
+    bug (a transposed weight, a gate out of order) is 1e-3 and more.
+    """
+    rec = arch.proj or arch.hidden
+    per_cell = (2 + rec + 2) + 4 + (arch.hidden if arch.proj else 0)
+    cells = arch.layers * (steps if arch.name in FIXED_HORIZON else 2 * steps)
+    return cells * per_cell * 2.0 ** -24
+
+
+def parity_passes(report: dict, tolerance: float, budget: float) -> bool:
+    """True when onnxruntime computes the trained model: within `tolerance` (or twice torch's own float32 noise) of
+    torch float32, or within the float32 rounding budget of the exact (float64) model. The second rule admits a
+    kernel that rounds differently from torch's (onnxruntime's LSTM on a one-layer LSTMP: 2.2e-5 from float64
+    where torch float32 is 2.6e-6) without loosening the check of the graph itself."""
+    return (report["scaled"] <= _parity_limit(report, tolerance)
+            or report.get("ort_float64_error", math.inf) <= max(tolerance, budget))
+
+
 def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarray], max_horizon: int = 25,
            min_horizon: int = 18, long_horizon: int = 0, tolerance: float = 1e-5) -> dict:
     """Returns the manifest written to out_dir with encoder.onnx and decoder.onnx; raises if parity fails.
@@ -458,13 +491,17 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
     if not fixed and long_horizon > max_horizon:
         long = decoder_model(model, long_horizon)
         long_report = parity_report(model, encoder, long, held_out, decode_horizon=long_horizon)
-        if not long_report["scaled"] <= _parity_limit(long_report, tolerance):
+        long_report["float32_budget"] = float32_budget(a, long_horizon)
+        if not parity_passes(long_report, tolerance, long_report["float32_budget"]):
             raise RuntimeError(f"{a.codec_name}: the H = {long_horizon} decoder differs from torch by {long_report['scaled']:.2e}")
         decoders[f"decoder_h{long_horizon}.onnx"] = long_horizon
         report = {**report, "long_decoder": long_report}
     limit = _parity_limit(report, tolerance)
-    if not report["scaled"] <= limit:
-        raise RuntimeError(f"{a.codec_name}: onnxruntime differs from torch by {report['scaled']:.2e} > {limit:.1e}")
+    report["float32_budget"] = float32_budget(a, max(held_out))
+    if not parity_passes(report, tolerance, report["float32_budget"]):
+        raise RuntimeError(f"{a.codec_name}: onnxruntime differs from torch by {report['scaled']:.2e} > {limit:.1e} "
+                           f"and from the float64 model by {report.get('ort_float64_error', math.nan):.2e} > "
+                           f"{max(tolerance, report['float32_budget']):.1e}")
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx.save(encoder, out_dir / "encoder.onnx")
     onnx.save(decoder, out_dir / "decoder.onnx")
@@ -491,7 +528,8 @@ def export(model: Codec, out_dir: Path, info: dict, held_out: dict[int, np.ndarr
         "validation_loss": info.get("validation_loss"),
         "parity_max_abs": max(report["latent_max_abs"], report["plan_max_abs"]),
         "parity": {**report, "tolerance": limit, "held_out_sequences": {str(h): len(v) for h, v in held_out.items()},
-                   "criterion": "max |onnxruntime - torch| / max(1, |torch|) over latents and plans"},
+                   "criterion": "max |onnxruntime - torch| / max(1, |torch|) over latents and plans <= tolerance, "
+                                "or onnxruntime's distance from the float64 model <= max(1e-5, float32_budget)"},
         "data_fingerprint": info.get("data_fingerprint"),
         "training": info.get("training", {}),
         "versions": versions(),

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from services.codec_trainer.config import PAPER, BuildConfig, RecordConfig, TrainConfig
+from services.codec_trainer.config import PAPER, BuildConfig, RecordConfig, TrainConfig, paper_scale_config
 from services.environment import configure_core
 
 
@@ -36,12 +36,13 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _train_one(job: tuple) -> dict:
-    from services.codec_trainer.record import load
+    from services.codec_trainer.record import load, load_seeds
     from services.codec_trainer.train import train_codec
 
     name, data_path, box_upper, train_config, work = job
-    plans, fp, _ = load(Path(data_path))
-    return train_codec(name, plans, fp, box_upper, train_config, Path(work))
+    plans, fp, settings = load(Path(data_path))
+    return train_codec(name, plans, fp, box_upper, train_config, Path(work), load_seeds(Path(data_path)),
+                       int(settings.get("iterations", 3)) + 1)
 
 
 def _recording(config: BuildConfig) -> Path:
@@ -140,19 +141,30 @@ def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]
 
 def _build_config(args) -> BuildConfig:
     out, work = Path(args.out), Path(args.work) if args.work else None
+    if args.quick and args.paper_scale:
+        raise _UsageError("dmpc train: --quick and --paper-scale exclude each other")
     if args.quick:
         config = BuildConfig.quick_config(out, work or Path("build/codec_trainer-quick"))
+    elif args.paper_scale:
+        config = paper_scale_config(out, work or Path("build/codec_trainer-paper"))
     else:
         config = BuildConfig(out=out, work=work or Path("build/codec_trainer"))
     changes: dict = {}
     if args.codecs:
         changes["codecs"] = tuple(args.codecs.split(","))
-    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials", "arch_from"):
+    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials", "arch_from", "stitch_to"):
         if getattr(args, flag, None) is not None:
             changes[flag] = getattr(args, flag)
     if changes:
         config = config.model_copy(update={"train": TrainConfig(**{**config.train.model_dump(), **changes})})
     return config
+
+
+def _ints(text: str, flag: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise _UsageError(f"dmpc train: {flag} {text!r}: expected comma-separated integers") from None
 
 
 def train_cli(argv: list[str]) -> int:
@@ -164,11 +176,16 @@ def train_cli(argv: list[str]) -> int:
         s.add_argument("--out", default="models", help="folder for the bundles")
         s.add_argument("--work", default=None, help="recording, checkpoints, optuna (default build/codec_trainer[-quick])")
         s.add_argument("--quick", action="store_true", help="the CI variant: a few scenarios and epochs")
+        s.add_argument("--paper-scale", action="store_true", help="the paper's 2000 + 5 x 200 scenarios, every sequence, "
+                       "up to 200 epochs in resumable sittings of --train-seconds (default 3600; work "
+                       "build/codec_trainer-paper)")
         s.add_argument("--codecs", default=None, help="comma-separated subset of the learned codecs "
                        "(the paper's six and their scaled variants, e.g. shred-s)")
         s.add_argument("--max-horizon", type=int, default=None, help="unroll the LSTM decoders to this H (default 25)")
         s.add_argument("--long-horizon", type=int, default=None,
                        help="add a second LSTM decoder for H up to this (default 30; 0: none)")
+        s.add_argument("--stitch-to", type=int, default=None, help="variable-horizon codecs also train on stitched "
+                       "sequences up to this H (two plans of one scenario, k steps apart; default 0: none)")
         s.add_argument("--search-seconds", type=float, default=None, help="Optuna time box per codec")
         s.add_argument("--train-seconds", type=float, default=None, help="final training time box per codec")
         s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
@@ -179,17 +196,30 @@ def train_cli(argv: list[str]) -> int:
     w = sub.add_parser("weights", help="write weights.npz (a live version's warm start) read back from the ONNX graphs")
     w.add_argument("--models", type=Path, default=Path("models"), help="folder of codec bundles (default models)")
     w.add_argument("--codecs", default="shred,ae", help="comma-separated; only SHRED and AE can be recovered")
-    r = sub.add_parser("record", help="only record the training data")
-    r.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main)
+    r = sub.add_parser("record", help="only record the training data (or, with --horizons, a set of longer "
+                       "horizons to test generalisation on: `evaluate --val-mse --plans`)")
+    r.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main, help="H = 20 scenarios")
+    r.add_argument("--extra", type=int, default=RecordConfig().scenarios_per_extra_horizon,
+                   help="scenarios per extra horizon (a random subset of the H = 20 ones)")
+    r.add_argument("--horizons", default=None, help="comma-separated extra horizons (default 21..25)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the extra horizons' subset")
+    r.add_argument("--workers", type=int, default=RecordConfig().workers, help="processes")
     r.add_argument("--out", default="build/codec_trainer/plans.npz")
+    r.add_argument("--paper-scale", action="store_true", help="the recording of `build --paper-scale` (2000 + 5 x 200 "
+                   "scenarios, to build/codec_trainer-paper/plans.npz; resumable), the other flags ignored")
     try:
         args = p.parse_args(argv)
         if args.action == "weights":
             return _weights(args.models, args.codecs.split(","))
+        if args.action == "record" and args.paper_scale:
+            _recording(paper_scale_config(Path("build/models-paper"), Path("build/codec_trainer-paper")))
+            return 0
         if args.action == "record":
             from services.codec_trainer.record import record
 
-            record(RecordConfig(scenarios_main=args.scenarios), Path(args.out))
+            horizons = {} if args.horizons is None else {"extra_horizons": _ints(args.horizons, "--horizons")}
+            record(RecordConfig(scenarios_main=args.scenarios, scenarios_per_extra_horizon=args.extra, seed=args.seed,
+                                workers=args.workers, **horizons), Path(args.out))
             return 0
         config = _build_config(args)
         if args.signing_key is not None and not args.signing_key.is_file():

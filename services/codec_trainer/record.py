@@ -14,6 +14,7 @@ import argparse
 import hashlib
 import json
 import multiprocessing
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -61,17 +62,35 @@ def fingerprint(arrays: dict[str, np.ndarray], settings: dict) -> str:
 
 
 def record(config: RecordConfig, out: Path, log=sys.stderr) -> dict:
-    """Returns {"path", "fingerprint", "counts"} after writing the recording to `out` (.npz)."""
+    """Returns {"path", "fingerprint", "counts"} after writing the recording to `out` (.npz).
+
+    Resumable: each finished scenario is kept in `<out>.parts/` (one .npy per scenario and H, with the settings it
+    was recorded with), so a recording stopped part-way goes on with the scenarios it has not got; the folder is
+    removed once the .npz is written. Parts of other settings are discarded.
+    """
     jobs = tasks(config)
     started = time.perf_counter()
+    parts = _parts_folder(out, config.settings())
     results: dict[int, list[tuple[int, np.ndarray]]] = {}
+    todo = []
+    for job in jobs:
+        path = parts / f"h{job[1]}_s{job[0]}.npy"
+        if path.is_file():
+            results.setdefault(job[1], []).append((job[0], np.load(path, allow_pickle=False)))
+        else:
+            todo.append(job)
+    if len(todo) < len(jobs):
+        print(f"record: resuming with {len(jobs) - len(todo)} of {len(jobs)} scenarios from {parts}", file=log, flush=True)
     ctx = multiprocessing.get_context("fork")
     with ctx.Pool(config.workers) as pool:
-        for k, (seed, horizon, plans) in enumerate(pool.imap_unordered(record_scenario, jobs), 1):
+        for k, (seed, horizon, plans) in enumerate(pool.imap_unordered(record_scenario, todo), 1):
+            tmp = parts / f"h{horizon}_s{seed}.tmp.npy"
+            np.save(tmp, plans, allow_pickle=False)
+            tmp.replace(parts / f"h{horizon}_s{seed}.npy")  # whole or absent, whenever the run stops
             results.setdefault(horizon, []).append((seed, plans))
-            if k % max(1, len(jobs) // 20) == 0 or k == len(jobs):
+            if k % max(1, len(todo) // 20) == 0 or k == len(todo):
                 elapsed = time.perf_counter() - started
-                print(f"record: {k}/{len(jobs)} scenarios, {elapsed:.0f} s, eta {elapsed / k * (len(jobs) - k):.0f} s",
+                print(f"record: {k}/{len(todo)} scenarios, {elapsed:.0f} s, eta {elapsed / k * (len(todo) - k):.0f} s",
                       file=log, flush=True)
     arrays: dict[str, np.ndarray] = {}
     for horizon, runs in sorted(results.items()):
@@ -82,9 +101,23 @@ def record(config: RecordConfig, out: Path, log=sys.stderr) -> dict:
     fp = fingerprint(arrays, settings)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, fingerprint=np.array(fp), settings=np.array(json.dumps(settings)), **arrays)
+    shutil.rmtree(parts)
     counts = {k: int(len(v)) for k, v in arrays.items() if k.startswith("h")}
     print(f"record: wrote {out} {counts} fingerprint {fp[:12]} in {time.perf_counter() - started:.0f} s", file=log)
     return {"path": str(out), "fingerprint": fp, "counts": counts}
+
+
+def _parts_folder(out: Path, settings: dict) -> Path:
+    """Returns the folder of the finished scenarios of a recording to `out` with these settings (emptied when they
+    were recorded with others)."""
+    parts = out.with_name(out.name.removesuffix(".npz") + ".parts")
+    meta = parts / "settings.json"
+    settings = json.loads(json.dumps(settings, sort_keys=True))
+    if parts.is_dir() and (not meta.is_file() or json.loads(meta.read_text()) != settings):
+        shutil.rmtree(parts)
+    parts.mkdir(parents=True, exist_ok=True)
+    meta.write_text(json.dumps(settings, sort_keys=True))
+    return parts
 
 
 def load(path: Path) -> tuple[dict[int, np.ndarray], str, dict]:
@@ -95,6 +128,12 @@ def load(path: Path) -> tuple[dict[int, np.ndarray], str, dict]:
     if fingerprint(arrays, settings) != fp:
         raise ValueError(f"{path}: fingerprint does not match its arrays")
     return {int(k[1:]): v for k, v in arrays.items() if k.startswith("h")}, fp, settings
+
+
+def load_seeds(path: Path) -> dict[int, np.ndarray]:
+    """Returns {H: the scenario seed of each row} of a recording (rows are a scenario's steps x candidates, in order)."""
+    with np.load(path, allow_pickle=False) as f:
+        return {int(k[len("seeds_h"):]): f[k] for k in f.files if k.startswith("seeds_h")}
 
 
 def main(argv: list[str] | None = None) -> int:

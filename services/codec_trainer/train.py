@@ -51,17 +51,45 @@ class Data:
 
 
 def split_data(plans: dict[int, np.ndarray], box_upper: np.ndarray, horizons: list[int], per_horizon: dict[int, int],
-               seed: int) -> Data:
-    """Returns the subsampled, normalised 90/10 split of the recorded plans for these horizons."""
+               seed: int, stitched: dict[int, tuple[int, np.ndarray]] | None = None) -> Data:
+    """Returns the subsampled, normalised 90/10 split of the recorded plans for these horizons, and of the stitched
+    ones ({H: (source H, stitch_pairs rows)}), which use no row of their source's validation split."""
     rng = np.random.default_rng(seed)
-    train, val = {}, {}
+    train, val, held = {}, {}, {}
     for h in horizons:
         x = plans[h]
         idx = rng.permutation(len(x))[: per_horizon[h]]
+        cut = max(1, int(round(0.9 * len(idx))))
         x = (x[idx] / box_upper).astype(np.float32)
+        train[h], val[h] = x[:cut], x[cut:] if len(x) > cut else x[-1:]
+        held[h] = np.zeros(len(plans[h]), bool)
+        held[h][idx[cut:]] = True
+    for h, (source, pairs) in sorted((stitched or {}).items()):
+        pairs = pairs[~held[source][pairs[:, 0]] & ~held[source][pairs[:, 1]]]
+        pairs = pairs[rng.permutation(len(pairs))[: per_horizon[h]]]
+        x = (stitch(plans[source], pairs, h) / box_upper).astype(np.float32)
         cut = max(1, int(round(0.9 * len(x))))
         train[h], val[h] = x[:cut], x[cut:] if len(x) > cut else x[-1:]
     return Data(train, val)
+
+
+def stitch_pairs(seeds: np.ndarray, candidates: int, steps: int) -> np.ndarray:
+    """Returns the (M, 2) row pairs (r, r') of a recording of one H whose rows are each scenario's time steps times
+    `candidates` (p_bar + 1) in order: r any candidate at step t, r' the last candidate (the plan the agent kept) at
+    step t + steps of the same scenario."""
+    rows = np.arange(len(seeds))
+    later = (rows // candidates + steps) * candidates + candidates - 1
+    ok = later < len(seeds)
+    rows, later = rows[ok], later[ok]
+    ok = seeds[rows] == seeds[later]
+    return np.stack([rows[ok], later[ok]], axis=1)
+
+
+def stitch(plans: np.ndarray, pairs: np.ndarray, horizon: int) -> np.ndarray:
+    """Returns sequences (M, horizon, 2): the plan u(t..t+H-1 | t) of each pair's first row followed by the last
+    horizon - H steps, u(t+H..t+horizon-1 | t+k), of the plan k = horizon - H steps later (its second row)."""
+    h = plans.shape[1]
+    return np.concatenate([plans[pairs[:, 0]], plans[pairs[:, 1], 2 * h - horizon:]], axis=1)
 
 
 def subsample(split: Split, total: int, seed: int) -> Split:
@@ -246,12 +274,13 @@ def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stder
 
 
 def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_upper: list[float], config: TrainConfig,
-                work: Path) -> dict:
+                work: Path, seeds: dict[int, np.ndarray] | None = None, candidates: int = 4) -> dict:
     """Returns the training record of one codec; its best weights go to <work>/checkpoints/<name>.pt."""
     torch.set_num_threads(1)
     log = sys.stderr
-    horizons = horizons_for(name, plans)
-    data = codec_data(name, plans, box_upper, config)
+    data = codec_data(name, plans, box_upper, config, seeds, candidates)
+    horizons = sorted(data.train)
+    stitched = [h for h in horizons if h not in plans]
     started = time.perf_counter()
     partial = work / "checkpoints" / f"{name}.partial.pt"
     params = _resumed_params(partial, fingerprint)
@@ -265,7 +294,7 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
     arch = arch_from(name, params)
     model = Codec(arch)
     key = json.dumps({"data": fingerprint, "arch": arch.to_dict(), "lr": params["lr"], "batch": params["batch"],
-                      "seed": config.seed}, sort_keys=True)
+                      "seed": config.seed, **({"stitched": stitched} if stitched else {})}, sort_keys=True)
     res = fit(model, data, params["lr"], params["batch"], config.max_epochs, config.patience, config.train_seconds,
               config.seed, f"{name} final", log, checkpoint=partial, key=key)
     torch.save(model.state_dict(), work / "checkpoints" / f"{name}.pt")  # intermediate artefact, never shipped
@@ -276,7 +305,7 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
         "data_fingerprint": fingerprint, "box_upper": list(box_upper),
         "training": {**res, "objective": "relative" if arch.scaled else "mse", "lr": params["lr"], "batch": params["batch"],
                      "search_trials": params.get("search_trials", 0), "search_best": params.get("search_best"),
-                     "settings_from": params.get("settings_from", "search"),
+                     "settings_from": params.get("settings_from", "search"), "stitched_horizons": stitched,
                      "train_sequences": {str(h): len(v) for h, v in data.train.items()},
                      "val_sequences": {str(h): len(v) for h, v in data.val.items()},
                      "max_epochs": config.max_epochs, "trial_epochs": config.trial_epochs,
@@ -320,11 +349,18 @@ def horizons_for(name: str, plans: dict[int, np.ndarray]) -> list[int]:
     return [20] if parse_name(name)[0] in FIXED_HORIZON else sorted(plans)
 
 
-def codec_data(name: str, plans: dict[int, np.ndarray], box_upper: list[float], config: TrainConfig) -> Data:
-    """Returns the 90/10 split one codec trains on (deterministic in the config's seed)."""
+def codec_data(name: str, plans: dict[int, np.ndarray], box_upper: list[float], config: TrainConfig,
+               seeds: dict[int, np.ndarray] | None = None, candidates: int = 4) -> Data:
+    """Returns the 90/10 split one codec trains on (deterministic in the config's seed); with the recording's row
+    seeds and candidates per step (p_bar + 1), a variable-horizon codec also gets config.stitch_to's stitched H."""
     horizons = horizons_for(name, plans)
-    per = {h: config.samples_main if h == 20 else config.samples_per_extra_horizon for h in horizons}
-    return split_data(plans, np.asarray(box_upper, np.float32), horizons, per, config.seed)
+    stitched = {}
+    if seeds is not None and config.stitch_to and parse_name(name)[0] not in FIXED_HORIZON:
+        source = max(plans)
+        stitched = {h: (source, stitch_pairs(seeds[source], candidates, h - source))
+                    for h in range(source + 1, config.stitch_to + 1)}
+    per = {h: config.samples_main if h == 20 else config.samples_per_extra_horizon for h in [*horizons, *stitched]}
+    return split_data(plans, np.asarray(box_upper, np.float32), horizons, per, config.seed, stitched)
 
 
 def held_out(name: str, plans: dict[int, np.ndarray], box_upper: list[float], config: TrainConfig,

@@ -383,37 +383,45 @@ def channel_figure(rows: list[list]):
 
 
 def cdf_figure(by_codec: dict[tuple[str, int], list[float]]):
-    """Returns the cdf-y figure: H = 20 for every codec (left), the variable-horizon codecs at the other H (right),
-    a codec's colour in both panels and a line style per H."""
+    """Returns the cdf-y figure: H = 20 for every codec (left), the variable-horizon codecs at the other H (the paper's
+    codecs in the middle, their scale-equivariant variants right, when there are records of them), a codec's colour
+    in every panel and a line style per H."""
     from matplotlib.lines import Line2D
 
-    from tools.reproduce.figures import codec_style
+    from tools.reproduce.figures import VARIANT_SUFFIX, codec_style
 
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
-    other_h = sorted({h for (c, h) in by_codec if h != 20 and c in VARIABLE_H})
+    other = {(c, h): ys for (c, h), ys in by_codec.items() if h != 20 and c in VARIABLE_H}
+    families = [("variable-horizon codecs, other H", PAPER_VARIABLE_H)]
+    if any(c.endswith(VARIANT_SUFFIX) for c, _ in other):
+        families.append(("their scale-equivariant variants, other H", VARIABLE_H[len(PAPER_VARIABLE_H):]))
+    fig, axes = plt.subplots(1, 1 + len(families), figsize=(6 * (1 + len(families)), 4.8))
+    other_h = sorted({h for _, h in other})
     styles = ["-", "--", "-.", ":", (0, (5, 1)), (0, (1, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (8, 2, 1, 2))]
     for (c, h), ys in sorted(by_codec.items()):
-        ys = np.sort(ys)
-        cdf = np.arange(1, len(ys) + 1) / len(ys)
         if h == 20:
-            axes[0].step(ys, cdf, where="post", label=c, **codec_style(c))
-        elif c in VARIABLE_H:
-            axes[1].step(ys, cdf, where="post", color=codec_style(c)["color"],
-                         linestyle=styles[other_h.index(h) % len(styles)], lw=1.1)
-    right = [Line2D([], [], color=codec_style(c)["color"], label=c) for c in VARIABLE_H
-             if any(k[0] == c and k[1] != 20 for k in by_codec)]
-    right += [Line2D([], [], color="gray", linestyle=styles[i % len(styles)], label=f"H={h}") for i, h in enumerate(other_h)]
-    for ax, title in zip(axes, ["H = 20, every codec", "variable-horizon codecs, other H"], strict=True):
+            ys = np.sort(ys)
+            axes[0].step(ys, np.arange(1, len(ys) + 1) / len(ys), where="post", label=c, **codec_style(c))
+    for ax, (title, names) in zip(axes[1:], families, strict=True):
+        for (c, h), ys in sorted(other.items()):
+            if c in names:
+                ys = np.sort(ys)
+                ax.step(ys, np.arange(1, len(ys) + 1) / len(ys), where="post", color=codec_style(c)["color"],
+                        linestyle=styles[other_h.index(h) % len(styles)], lw=1.1)
+        handles = [Line2D([], [], color=codec_style(c)["color"], label=c) for c in names if any(k[0] == c for k in other)]
+        if handles:
+            handles += [Line2D([], [], color="gray", linestyle=styles[i % len(styles)], label=f"H={h}")
+                        for i, h in enumerate(other_h)]
+            ax.legend(handles=handles, loc="upper left", ncol=4, fontsize=6, frameon=False)
+        ax.set_title(title)
+    axes[0].set_title("H = 20, every codec")
+    for ax in axes:
         ax.set_xscale("log")
         ax.set_xlabel("y-error at 300 s in m")
         ax.set_ylabel("empirical CDF")
         ax.set_ylim(0, 1.45)  # room above the curves for the legend
-        ax.set_title(title)
     if axes[0].get_legend_handles_labels()[0]:
         axes[0].legend(loc="upper left", ncol=4, fontsize=6, frameon=False)
-    if right:
-        axes[1].legend(handles=right, loc="upper left", ncol=4, fontsize=6, frameon=False)
     fig.tight_layout()
     return fig
 
