@@ -285,6 +285,8 @@ def test_a_recording_of_longer_horizons_is_a_test_set_of_its_own(tmp_path):
     assert header == "| codec | MSE H=26 |"  # the extra horizons only: H = 20 is the training's
     assert none == "| none | 0.00e+00 |"
     assert float(dct.split("|")[2]) > 1e-3  # ten coefficients of white noise lose most of it
+    first = validation_mse(tmp_path, ["dct10"], relative=True, plans_file=tmp_path / "long.npz", first_steps=1)
+    assert float(first.splitlines()[-1].split("|")[2]) != float(dct.split("|")[2])  # u(0) alone
 
 
 def test_codecs_cli_lists_json(capsys, tmp_path):

@@ -139,11 +139,12 @@ def table(path: Path, policy: str = "sender-exact") -> str:
 
 
 def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative: bool = False,
-                   plans_file: Path | None = None) -> str:
+                   plans_file: Path | None = None, first_steps: int = 0, models: Path | None = None) -> str:
     """Returns a Markdown table of each codec's MSE (plans / box) on the build's validation split, per H; relative:
     each plan's error divided by its scale max |u| first (the zero plans left out), what decides the closed loop
     near the goal, where the plans shrink. plans_file: every plan of that recording instead (`dmpc train record
-    --horizons 26,...,30`: horizons beyond the training range), per H other than the main one."""
+    --horizons 26,...,30`: horizons beyond the training range), per H other than the main one. first_steps: the
+    error of the plan's first steps only, u(t..t+first_steps-1 | t), which an LSTM decoder rebuilds last."""
     from dmpc.codec import CodecError, make_codec
     from services.codec_trainer.config import TrainConfig
     from services.codec_trainer.record import load
@@ -159,7 +160,7 @@ def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative:
     for name in codecs:
         cells = []
         try:
-            codec = make_codec(name)
+            codec = make_codec(name, models_dir=models)
         except CodecError:
             continue
         for h in sorted(val):
@@ -173,6 +174,8 @@ def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative:
                 scale = np.abs(x).max(axis=(1, 2), keepdims=True)
                 nonzero = scale[:, 0, 0] > 0
                 err = err[nonzero] / scale[nonzero]
+            if first_steps:
+                err = err[:, :first_steps]
             cells.append(f"{np.mean(err ** 2):.2e}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -194,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-mse", action="store_true", help="print the validation-split MSE per codec and exit")
     p.add_argument("--relative", action="store_true", help="with --val-mse: the error relative to each plan's scale")
     p.add_argument("--work", type=Path, default=Path("build/codec_trainer"), help="the build's work folder")
+    p.add_argument("--models", type=Path, default=None, help="with --val-mse: the bundles of this folder (default: "
+                   "the shipped models/)")
+    p.add_argument("--first-steps", type=int, default=0, help="with --val-mse: only the plans' first K steps (what "
+                   "an LSTM decoder rebuilds last)")
     p.add_argument("--plans", type=Path, default=None, help="with --val-mse: a recording to test on instead of the "
                    "validation split (its extra horizons)")
     args = p.parse_args(argv)
@@ -201,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         print(table(args.results))
         return 0
     if args.val_mse:
-        print(validation_mse(args.work, args.codecs.split(","), relative=args.relative, plans_file=args.plans))
+        print(validation_mse(args.work, args.codecs.split(","), relative=args.relative, plans_file=args.plans,
+                             first_steps=args.first_steps, models=args.models))
         return 0
     study(args.codecs.split(","), [int(n) for n in args.agents.split(",")], args.seeds, args.policies.split(","),
           args.duration_s, args.horizon, args.workers, args.results)
