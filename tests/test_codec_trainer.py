@@ -103,6 +103,7 @@ def test_parity_admits_a_kernel_within_float32_rounding_of_the_exact_model_and_n
     one_layer = float32_budget(Arch("lstmp", layers=1), 25)
     assert float32_budget(Arch("lstmp", layers=2), 25) == 2 * one_layer  # per cell and layer
     assert float32_budget(Arch("shred", layers=1), 20) < float32_budget(Arch("cell-lstm", layers=1), 20)  # no decoder recurrence
+    assert float32_budget(Arch("ae"), 20) == 0.0  # no LSTM: the tolerance alone
     # the shipped one-layer lstmp-s: onnxruntime 1.9e-5 from torch float32 (noise 2.6e-6), 2.2e-5 from float64
     kernel = {"scaled": 1.9e-5, "torch_float32_noise": 2.6e-6, "ort_float64_error": 2.2e-5}
     assert parity_passes(kernel, 1e-5, one_layer)

@@ -109,11 +109,13 @@ def paper_scale_config(out: Path, work: Path, sitting_seconds: float = 3600.0) -
     """Returns the paper's scale (section 4): 2000 H = 20 scenarios and 200 per H = 21..25, every recorded sequence
     used, at most 200 epochs, stopped by the validation loss rather than a time box. Each call trains every codec
     for one sitting of `sitting_seconds` and the next goes on after its last epoch (`make models-paper`)."""
-    return BuildConfig(out=out, work=work,
-                       record=RecordConfig(scenarios_main=PAPER["scenarios_main"],
-                                           scenarios_per_extra_horizon=PAPER["scenarios_per_extra_horizon"]),
-                       train=TrainConfig(samples_main=PAPER["scenarios_main"] * 800,  # 200 steps x 4 candidates
-                                         samples_per_extra_horizon=PAPER["scenarios_per_extra_horizon"] * 800,
+    record = RecordConfig(scenarios_main=PAPER["scenarios_main"],
+                          scenarios_per_extra_horizon=PAPER["scenarios_per_extra_horizon"])
+    # 200 steps of the paper's 0.25 s (dmpc.formation.DT_S; not imported: casadi) x 4 candidates
+    per_scenario = round(record.duration_s / 0.25) * (record.iterations + 1)
+    return BuildConfig(out=out, work=work, record=record,
+                       train=TrainConfig(samples_main=record.scenarios_main * per_scenario,
+                                         samples_per_extra_horizon=record.scenarios_per_extra_horizon * per_scenario,
                                          max_epochs=PAPER["max_epochs"], train_seconds=sitting_seconds))
 
 

@@ -457,9 +457,11 @@ def float32_budget(arch: Arch, steps: int) -> float:
     its gates' pre-activations (k = input + recurrent state + the two bias vectors of ONNX's LSTM), the cell update
     f c + i g, tanh (c) and o tanh (c) (4 more), and LSTMP's projection (k = hidden); a contracting recurrence
     passes each cell's error on at most once. Not counted: the error of the kernels' tanh and sigmoid
-    approximations. A fixed-horizon decoder (SHRED, AE) has no recurrence: the budget is the encoder's. An export
-    bug (a transposed weight, a gate out of order) is 1e-3 and more.
+    approximations. SHRED's FNN decoder has no recurrence: its budget is the encoder's; the AE has no LSTM at all
+    (0: only the tolerance applies). An export bug (a transposed weight, a gate out of order) is 1e-3 and more.
     """
+    if arch.name == "ae":
+        return 0.0
     rec = arch.proj or arch.hidden
     per_cell = (2 + rec + 2) + 4 + (arch.hidden if arch.proj else 0)
     cells = arch.layers * (steps if arch.name in FIXED_HORIZON else 2 * steps)
