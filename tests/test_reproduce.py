@@ -212,10 +212,20 @@ def test_the_improved_section_takes_missing_paper_cells_from_the_document_and_sa
     h20 = _records("lstmp-s", lambda n, s: 1e-21, agents=(2, 3))
     horizons = (_records("lstm-fflh", lambda n, s: 1e-5, horizon=30, agents=(2, 3, 4), seeds=6)
                 + _records("lstm-fflh-s", lambda n, s: 1e-20, horizon=30, agents=(2, 3, 4), seeds=6))
-    text = "\n".join(results_doc.improved_section(h20, horizons, documented))
+    text = "\n".join(results_doc.improved_section(h20, horizons, documented, stitched={"lstm-fflh-s": [26, 27, 30]}))
     assert "| lstmp | 5.81e-06* | - |" in text and "from the table-h20 table above" in text
+    assert "also on stitched sequences" in text and "lstm-fflh-s on H = 26..30" in text
     assert "so far met (not every N measured yet for lstmp-s)" in text
     assert "lstm-fflh-s below 1e-10 at H = 30: 1.00e-20, met" in text and "| lstm-fflh (paper) | 1.45e-05 |" in text
+
+
+def test_the_stitched_horizons_are_read_from_the_manifests(tmp_path):
+    for name, training in (("lstmp-s", {"stitched_horizons": [26, 30]}), ("shred", {}), ("ae", None)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "manifest.json").write_text(json.dumps({"training": training} if training is not None else {}))
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "manifest.json").write_text("{")
+    assert results_doc.stitched_horizons(tmp_path) == {"lstmp-s": [26, 30]}
 
 
 def test_insert_section_replaces_an_earlier_one(tmp_path):

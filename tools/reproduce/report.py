@@ -303,7 +303,8 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
             lines += ["The paper: no reduction reaches a y-error below 1e-9 m in 100 % of the runs, closely followed by "
                       "SHRED; SHRED's y-error is almost two orders of magnitude below the AE's; Cell LSTM and LSTMP barely "
                       "reach 1 mm.", ""]
-    lines += improved_section(records.get("table-h20", []), records.get("table-horizons", []))
+    lines += improved_section(records.get("table-h20", []), records.get("table-horizons", []),
+                              stitched=stitched_horizons(models))
     if "table-channel" in sections:
         lines += ["## The channel experiment on real processes (network namespaces, veth, tc tbf)", "", _netns(out_root), ""]
     lines += ["## Where and why we differ", ""] + [p + "\n" for p in discussion(records, models, out_root)]
@@ -328,7 +329,8 @@ def cli(argv: list[str]) -> int:
         docs = Path(args.docs)
         lines = improved_section(reproduce.read_records(Path(args.out) / "table-h20" / "runs.jsonl"),
                                  reproduce.read_records(Path(args.out) / "table-horizons" / "runs.jsonl"),
-                                 docs.read_text() if docs.exists() else "")
+                                 docs.read_text() if docs.exists() else "",
+                                 stitched=stitched_horizons(ROOT / "models"))
         if not lines:
             print("dmpc reproduce improved: no records of a scale-equivariant codec (<name>-s) in "
                   f"{args.out}/table-h20 or table-horizons", file=sys.stderr)
@@ -581,11 +583,12 @@ IMPROVED_TARGET = 1e-14  # issue 14: every scale-equivariant codec's mean final 
 FFLH_H30_TARGET = 1e-10  # and lstm-fflh-s at H = 30 below this (the paper: 1.45e-5)
 
 
-def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "", scenarios: int = 20) -> list[str]:
+def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "", scenarios: int = 20,
+                     stitched: dict[str, list[int]] | None = None) -> list[str]:
     """Returns the Markdown lines comparing each paper codec with its scale-equivariant variant (`<name>-s`): mean
     final value per N at H = 20 (seeds below `scenarios`) and per H over N = 2..4, the paper's beside them, and the
     issue's targets checked. A paper codec's cell without records comes from the table-h20 table in docs_text
-    (marked *)."""
+    (marked *). stitched: {codec: H trained on stitched sequences} (`stitched_horizons`), said under the H table."""
     improved = sorted({r["codec"] for r in h20 + horizons if r["codec"].endswith("-s")})
     if not improved:
         return []
@@ -643,7 +646,11 @@ def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "",
     variable = [c for c in improved if any(r["codec"] == c for r in horizons)]
     if variable:
         hs = sorted({r["horizon"] for r in horizons})
-        lines += ["", "Variable-horizon codecs over H (mean over N = 2..4, the scenarios of table-horizons):", "",
+        trained = [f"{c} on H = {min(hs_)}..{max(hs_)}" for c, hs_ in sorted((stitched or {}).items())
+                   if c in variable and hs_]
+        lines += ["", "Variable-horizon codecs over H (mean over N = 2..4, the scenarios of table-horizons). Every codec "
+                  "was trained on the recorded H = 20..25" + ("; also on stitched sequences (two recorded plans of one "
+                  "scenario, docs/CODECS.md): " + ", ".join(trained) if trained else "") + ":", "",
                   "| codec | " + " | ".join(f"H = {h}" for h in hs) + " |", "|---|" + "---|" * len(hs)]
         for variant in variable:
             base = variant.removesuffix("-s")
@@ -659,6 +666,19 @@ def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "",
             lines += ["", f"Target of issue 14: lstm-fflh-s below {FFLH_H30_TARGET:.0e} at H = 30: {at30:.2e}, "
                       + ("met" if at30 < FFLH_H30_TARGET else "NOT met") + " (the paper's LSTM+FFLH: 1.45e-05)."]
     return lines + [""]
+
+
+def stitched_horizons(models: Path) -> dict[str, list[int]]:
+    """Returns {codec: the horizons it was trained on as stitched sequences} from the bundles' manifests in models."""
+    out = {}
+    for manifest in sorted(models.glob("*/manifest.json")):
+        try:
+            horizons = (json.loads(manifest.read_text()).get("training") or {}).get("stitched_horizons") or []
+        except (OSError, ValueError):
+            continue
+        if horizons:
+            out[manifest.parent.name] = [int(h) for h in horizons]
+    return out
 
 
 def insert_section(docs: Path, title: str, lines: list[str], before: str = "## Where and why we differ") -> None:
