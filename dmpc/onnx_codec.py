@@ -29,7 +29,8 @@ from dmpc.formation import InputBox
 LEARNED = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
 # Their scale-equivariant variants (issue 14): the same graphs wrapped so that the plan's scale is the 11th
 # number; to the runtime just bundles with latent_size 11 (docs/CODECS.md).
-SCALED = tuple(f"{name}-s" for name in LEARNED)
+SCALED_SUFFIX = "-s"
+SCALED = tuple(name + SCALED_SUFFIX for name in LEARNED)
 FORMAT = "dmpc-codec/1"
 DEFAULT_POLICY = "sender-exact"
 

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from dmpc.codec import CodecError, codec_names, make_codec
+from dmpc.onnx_codec import SCALED_SUFFIX
 from schemas.wire import plan_message_size
 from services.environment import configure_core
 
@@ -89,8 +90,8 @@ def variant_ratios(decode_us: dict[tuple[str, int], float]) -> list[str]:
     """Returns a line per scaled variant (`<name>-s`) comparing its batch-1 decode with its paper codec's, same H."""
     lines = []
     for (name, horizon), us in sorted(decode_us.items()):
-        base = decode_us.get((name.removesuffix("-s"), horizon))
-        if not name.endswith("-s") or base is None:
+        base = decode_us.get((name.removesuffix(SCALED_SUFFIX), horizon))
+        if not name.endswith(SCALED_SUFFIX) or base is None:
             continue
         ratio = us / base
         lines.append(f"- {name}: {us:.1f} us at H = {horizon} = {ratio:.2f}x {name[:-2]}'s {base:.1f} us; "

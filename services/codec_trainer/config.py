@@ -17,7 +17,8 @@ from services.settings import ConnectionSettings
 NAMES = ("shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae")
 # Their scale-equivariant variants (models.Arch.scaled, issue 14): the same networks on the plan divided by its
 # largest entry, which is sent as an 11th number.
-VARIANTS = tuple(f"{name}-s" for name in NAMES)
+SCALED_SUFFIX = "-s"  # as dmpc.onnx_codec.SCALED_SUFFIX (not imported here: the core pulls in casadi)
+VARIANTS = tuple(name + SCALED_SUFFIX for name in NAMES)
 CODECS = NAMES + VARIANTS
 
 # The paper's numbers (section 4), for the manifests' record of what was scaled down.

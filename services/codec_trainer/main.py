@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from services.codec_trainer.config import PAPER, BuildConfig, RecordConfig, TrainConfig, paper_scale_config
+from services.codec_trainer.config import PAPER, SCALED_SUFFIX, BuildConfig, RecordConfig, TrainConfig, paper_scale_config
 from services.environment import configure_core
 
 
@@ -41,8 +41,8 @@ def _train_one(job: tuple) -> dict:
 
     name, data_path, box_upper, train_config, work = job
     plans, fp, settings = load(Path(data_path))
-    return train_codec(name, plans, fp, box_upper, train_config, Path(work), load_seeds(Path(data_path)),
-                       int(settings.get("iterations", 3)) + 1)
+    seeds = load_seeds(Path(data_path)) if train_config.stitch_to else None  # only stitching reads them
+    return train_codec(name, plans, fp, box_upper, train_config, Path(work), seeds, int(settings.get("iterations", 3)) + 1)
 
 
 def _recording(config: BuildConfig) -> Path:
@@ -81,7 +81,7 @@ def build(config: BuildConfig) -> dict:
                   "epochs)", file=sys.stderr)
         todo.append((name, str(data_path), box_upper, config.train, str(config.work)))
     # The slow LSTM-decoded codecs first, so the two workers finish together.
-    todo.sort(key=lambda j: j[0].removesuffix("-s") in ("shred", "ae"))
+    todo.sort(key=lambda j: j[0].removesuffix(SCALED_SUFFIX) in ("shred", "ae"))
     if todo:
         with multiprocessing.get_context("spawn").Pool(min(config.train.workers, len(todo)), initializer=configure_core) as pool:
             for rec in pool.imap_unordered(_train_one, todo):

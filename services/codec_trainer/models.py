@@ -21,10 +21,9 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from services.codec_trainer.config import NAMES
+from services.codec_trainer.config import NAMES, SCALED_SUFFIX
 
 LATENT = 10
-SCALED_SUFFIX = "-s"
 # Below this scale a plan is the zero plan: it is divided by SCALE_FLOOR instead (and rebuilt times s, about 0).
 SCALE_FLOOR = 1e-30
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU, "identity": nn.Identity}

@@ -22,13 +22,14 @@ import numpy as np
 from matplotlib import colormaps
 
 from dmpc.formation import DT_S, desired_poses
+from dmpc.onnx_codec import SCALED_SUFFIX
 
 # The codecs of dmpc.codec.codec_names(), in a fixed order: tab20's ten dark shades, black for the eleventh (tab20's
 # light blue is hard to tell from none's blue), then tab20's light shades for codecs not named here.
 CODEC_ORDER = ("none", "shred", "cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh", "ae", "dct10", "pca10", "f16", "f32")
 _PALETTE = ([colormaps["tab20"](i) for i in range(0, 20, 2)] + [(0.0, 0.0, 0.0, 1.0)]
             + [colormaps["tab20"](i) for i in range(1, 20, 2)])
-VARIANT_SUFFIX = "-s"  # an improved variant draws dashed in its paper codec's colour
+VARIANT_SUFFIX = SCALED_SUFFIX  # an improved variant draws dashed in its paper codec's colour
 
 
 def codec_style(name: str) -> dict:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dmpc.onnx_codec import SCALED_SUFFIX
 from services.environment import configure_core
 from services.errors import UsageError
 from services.runs import Progress
@@ -144,7 +145,7 @@ def jobs_for(name: str, scenarios: int | None, codecs: list[str] | None) -> list
 
 
 PAPER_VARIABLE_H = ("cell-lstm", "lstmp", "lstm-ffl", "lstm-fflh")
-VARIABLE_H = PAPER_VARIABLE_H + tuple(f"{c}-s" for c in PAPER_VARIABLE_H)  # and their scaled variants (issue 14)
+VARIABLE_H = PAPER_VARIABLE_H + tuple(c + SCALED_SUFFIX for c in PAPER_VARIABLE_H)  # and their scaled variants (issue 14)
 _CODEC_CACHE: dict = {}
 
 
@@ -388,12 +389,12 @@ def cdf_figure(by_codec: dict[tuple[str, int], list[float]]):
     in every panel and a line style per H."""
     from matplotlib.lines import Line2D
 
-    from tools.reproduce.figures import VARIANT_SUFFIX, codec_style
+    from tools.reproduce.figures import codec_style
 
     plt = _pyplot()
     other = {(c, h): ys for (c, h), ys in by_codec.items() if h != 20 and c in VARIABLE_H}
     families = [("variable-horizon codecs, other H", PAPER_VARIABLE_H)]
-    if any(c.endswith(VARIANT_SUFFIX) for c, _ in other):
+    if any(c.endswith(SCALED_SUFFIX) for c, _ in other):
         families.append(("their scale-equivariant variants, other H", VARIABLE_H[len(PAPER_VARIABLE_H):]))
     fig, axes = plt.subplots(1, 1 + len(families), figsize=(6 * (1 + len(families)), 4.8))
     other_h = sorted({h for _, h in other})

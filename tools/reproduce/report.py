@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dmpc.onnx_codec import SCALED_SUFFIX
 from tools.reproduce import figures as paper
 from tools.reproduce import main as reproduce
 from tools.reproduce.main import (
@@ -86,7 +87,7 @@ def findings(records: dict[str, list[dict]]) -> list[str]:
                        f"({_mean(h20, codec=best) / shred:.0f}x).")
         linear = [c for c in ("dct10", "pca10") if c in codecs]
         for family, learned in (("paper-faithful", [c for c in ("shred", "ae", *PAPER_VARIABLE_H) if c in codecs]),
-                                ("scale-equivariant (issue 14)", [c for c in codecs if c.endswith("-s")])):
+                                ("scale-equivariant (issue 14)", [c for c in codecs if c.endswith(SCALED_SUFFIX)])):
             if not (learned and linear):
                 continue
             best_learned = min(learned, key=lambda c: _mean(h20, codec=c))
@@ -589,7 +590,7 @@ def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "",
     final value per N at H = 20 (seeds below `scenarios`) and per H over N = 2..4, the paper's beside them, and the
     issue's targets checked. A paper codec's cell without records comes from the table-h20 table in docs_text
     (marked *). stitched: {codec: H trained on stitched sequences} (`stitched_horizons`), said under the H table."""
-    improved = sorted({r["codec"] for r in h20 + horizons if r["codec"].endswith("-s")})
+    improved = sorted({r["codec"] for r in h20 + horizons if r["codec"].endswith(SCALED_SUFFIX)})
     if not improved:
         return []
     h20 = [r for r in h20 if r["seed"] < scenarios]
@@ -606,7 +607,7 @@ def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "",
              "|---|" + "---|" * (len(ns) + 2)]
     unmet, worse, missing, starred = [], [], [], False
     for variant in (c for c in improved if any(r["codec"] == c for r in h20)):
-        base = variant.removesuffix("-s")
+        base = variant.removesuffix(SCALED_SUFFIX)
         means: dict[str, dict[int, float]] = {}
         for codec in (base, variant):
             cells, pooled, means[codec] = [], [], {}
@@ -653,7 +654,7 @@ def improved_section(h20: list[dict], horizons: list[dict], docs_text: str = "",
                   "scenario, docs/CODECS.md): " + ", ".join(trained) if trained else "") + ":", "",
                   "| codec | " + " | ".join(f"H = {h}" for h in hs) + " |", "|---|" + "---|" * len(hs)]
         for variant in variable:
-            base = variant.removesuffix("-s")
+            base = variant.removesuffix(SCALED_SUFFIX)
             lines.append(f"| {base} (paper) | " + " | ".join(
                 f"{PAPER_HORIZONS[(base, h)][0]:.2e}" if PAPER_HORIZONS.get((base, h), (None,))[0] else "-" for h in hs)
                 + " |")
