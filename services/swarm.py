@@ -82,6 +82,11 @@ def wait_for_port(port: int, timeout_s: float) -> bool:
     return False
 
 
+# Sync timing: the simulator waits for a step's inputs this many times as long as an agent waits for a plan (the
+# services' defaults: 30 s and 10 s), since the inputs come after the agents' own waits.
+SIMULATOR_WAITS = 3
+
+
 @dataclass
 class SwarmOptions:
     """What a local swarm runs: the flags of `dmpc simulate` plus the timing mode and where things go."""
@@ -206,6 +211,7 @@ class Swarm:
                                   "--plant", o.plant,
                                   "--codec", o.codec, "--timing", o.mode, "--run-id", self.run_id,
                                   "--wait-for-metrics", "--runs", runs, "--metrics-port", "0",
+                                  "--sync-timeout-s", str(SIMULATOR_WAITS * o.sync_timeout_s),
                                   "--start-timeout-s", str(o.start_timeout_s)])
         return self
 
@@ -338,7 +344,8 @@ def parser() -> argparse.ArgumentParser:
     add_progress_arguments(p)
     p.add_argument("--plot", action="store_true", help="also draw the plots into the run folder (needs matplotlib)")
     p.add_argument("--no-metrics", action="store_true", help="no Prometheus endpoints")
-    p.add_argument("--sync-timeout-s", type=float, default=10.0, help="sync timing: longest wait for a plan, in seconds")
+    p.add_argument("--sync-timeout-s", type=float, default=10.0, help="sync timing: an agent's longest wait for a plan, in seconds "
+                   f"(the simulator waits {SIMULATOR_WAITS}x that for a step's inputs)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
                    help="log level of the services (their logs go to <out>/logs/)")
     p.add_argument("--runs", type=int, default=1, help="runs of the scenario, one after the other (default 1)")

@@ -10,7 +10,7 @@ import json
 import pytest
 
 from dmpc.scenarios import parking_scenario
-from services.swarm import Swarm, SwarmOptions
+from services.swarm import SIMULATOR_WAITS, Swarm, SwarmOptions
 from services.swarm import cli as swarm_cli
 
 
@@ -34,6 +34,8 @@ def test_an_external_agent_is_left_out_until_it_joins_from_elsewhere(tmp_path):
                            external_agents=(1,), sync_timeout_s=30.0)
     with Swarm(options) as swarm:
         assert "agent-0" in swarm.procs and "agent-1" not in swarm.procs  # the simulator waits for it
+        sim = swarm.args["simulator"]  # the swarm's timeout reaches the simulator too (before: its env or default)
+        assert float(sim[sim.index("--sync-timeout-s") + 1]) == SIMULATOR_WAITS * 30.0
         time.sleep(2.0)
         assert swarm.procs["simulator"].poll() is None
         swarm.respawn("agent-1")  # "elsewhere": the flags the swarm kept for it, as a Pi would be configured

@@ -162,7 +162,6 @@ def main(argv: list[str] | None = None) -> int:
         put_on_fat(disk, offset, work / "id_ed25519.pub", "authorized_keys")
 
         # The host's part of the swarm: router, metrics, simulator, agent 0; agent 1 is the VM's.
-        os.environ["DMPC_SYNC_TIMEOUT_S"] = "180"  # the simulator's wait for a step's inputs (emulated agent)
         options = SwarmOptions(agents=2, duration_s=args.duration_s, iterations=args.iterations, mode="sync",
                                out=work / "run", sync_timeout_s=180.0, start_timeout_s=args.timeout_s,
                                metrics=False, external_agents=(VM_AGENT,))
@@ -186,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
                "-serial", f"file:{console}", "-kernel", str(kernel), "-initrd", str(initrd),
                "-append", "root=LABEL=RASPIROOT rw rootwait console=ttyAMA0 fsck.repair=yes net.ifnames=0",
                "-drive", f"if=none,file={disk},format=raw,id=hd0", "-device", "virtio-blk-pci,drive=hd0",
-               "-netdev", netdev, "-device", "virtio-net-pci,netdev=net0"]
+               # romfile= : no PXE option ROM (the kernel is given; ipxe-qemu, a Recommends, is not installed)
+               "-netdev", netdev, "-device", "virtio-net-pci,netdev=net0,romfile="]
         result["qemu"] = " ".join(cmd[:9])
         started = time.monotonic()
         qemu = subprocess.Popen(["nice", "-n", "5", *cmd], stdin=subprocess.DEVNULL, stdout=open(work / "qemu.log", "w"),

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Makes this machine able to build and run the dmpc images without any image registry:
 #
-#   deploy/offline/engine.sh            # idempotent; `make images` and `make e2e` call it first
+#   deploy/offline/engine.sh              # idempotent; `make images` and `make e2e` call it first
+#   deploy/offline/engine.sh --emulation  # debootstrap and arm64 emulation only (`make pi-image`)
 #
 # - a Docker engine with the compose v2 plugin and buildx: used as found, else Debian packages
 #   (docker.io 26, docker-compose 2.26, docker-buildx 0.13 from trixie, pinned so that nothing else
@@ -99,6 +100,13 @@ daemon() {
     exit 1
 }
 
+if [[ ${1:-} == --emulation ]]; then
+    tools
+    binfmt
+    log "ready: $(/usr/bin/qemu-aarch64 --version | head -n1)"
+    exit 0
+fi
+[[ $# -eq 0 ]] || { log "unknown argument $1 (known: --emulation)"; exit 2; }
 engine_packages
 tools
 binfmt

@@ -5,7 +5,7 @@
 #   DMPC_WARM_SIZES="2:20 4:20" ...    # formation sizes N:H whose CasADi kernels are precompiled into the image
 #
 # Debian bookworm arm64 from Debian packages only: debootstrap under qemu-user 10 (registered for aarch64
-# with binfmt_misc flags PF, as deploy/offline/engine.sh does), linux-image-arm64 and raspi-firmware as in
+# with binfmt_misc flags PF by deploy/offline/engine.sh --emulation), linux-image-arm64 and raspi-firmware as in
 # Debian's own Raspberry Pi images (FAT partition RASPIFIRM on /boot/firmware, ext4 RASPIROOT on /), the
 # agent runtime as a venv in /opt/dmpc/venv (the pins of deploy/requirements-runtime.txt, pip's CA
 # bundle passed in, never kept) with the project editable in /opt/dmpc/app as in the Dockerfile, and the
@@ -48,19 +48,8 @@ if [[ ${#need[@]} -gt 0 ]]; then
     log "installing ${need[*]}"
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
 fi
-if [[ $(uname -m) != aarch64 ]]; then
-    if [[ ! -x /usr/bin/qemu-aarch64 ]] || ! /usr/bin/qemu-aarch64 --version | grep -qE 'version (9|1[0-9])\.'; then
-        log "needs qemu-user 9 or newer as /usr/bin/qemu-aarch64: deploy/offline/engine.sh installs it (trixie's qemu-user 10)"
-        exit 1
-    fi
-    mountpoint -q /proc/sys/fs/binfmt_misc || mount -t binfmt_misc binfmt_misc /proc/sys/fs/binfmt_misc
-    if [[ ! -e /proc/sys/fs/binfmt_misc/qemu-aarch64 ]]; then
-        log "registering /usr/bin/qemu-aarch64 for arm64 binaries (flags PF)"
-        magic='\x7fELF\x02\x01\x01\x00\x00\x00\x00\x00\x00\x00\x00\x00\x02\x00\xb7\x00'
-        mask='\xff\xff\xff\xff\xff\xff\xff\x00\xff\xff\xff\xff\xff\xff\xff\xff\xfe\xff\xff\xff'
-        echo ":qemu-aarch64:M::${magic}:${mask}:/usr/bin/qemu-aarch64:PF" > /proc/sys/fs/binfmt_misc/register
-    fi
-fi
+# arm64 emulation (trixie's qemu-user 10, binfmt_misc flags PF) and debootstrap, installed if missing.
+[[ $(uname -m) == aarch64 ]] || deploy/offline/engine.sh --emulation
 mirror=$(grep -hsE '^URIs:' /etc/apt/sources.list.d/*.sources | awk '{print $2}' | grep -v -- '-security' | head -n1 || true)
 [[ -n "$mirror" ]] || mirror=$(grep -hsE '^deb ' /etc/apt/sources.list | awk '{print $2}' | grep -v -- '-security' | head -n1 || true)
 [[ -n "$mirror" ]] || { log "no Debian mirror in the apt sources"; exit 1; }
@@ -85,6 +74,9 @@ in_root() { chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HO
 save_stage() { tar -C "$root" --xattrs --xattrs-include='*' --acls --numeric-owner -cf "$1.part" . && mv "$1.part" "$1"; }
 load_stage() { rm -rf "$root"; mkdir -p "$root"; tar -C "$root" --xattrs --xattrs-include='*' --acls --numeric-owner -xf "$1"; }
 key_of() { cat "$@" | sha256sum | cut -c1-16; }
+# Succeeds, saying so, when stage $1's tar $2 is cached. A stage's own commands stay in the caller's `if` body:
+# errexit holds there, and not in a function called as an `if` condition.
+cached() { [[ -f $2 ]] && log "$1 from the cache ($2)"; }
 
 # --- stage 1: the Debian system (debootstrap, kernel, Pi firmware, Wi-Fi, ssh, time sync) --------------
 packages=systemd-sysv,udev,kmod,dbus,netbase,procps,iproute2,iputils-ping,less,ca-certificates,python3,python3-venv
@@ -93,9 +85,7 @@ firmware_packages=(linux-image-arm64 raspi-firmware firmware-brcm80211)
 system_key=$(echo "$suite $mirror $packages ${firmware_packages[*]}" | sha256sum | cut -c1-16)
 system_tar=$cache/system-$system_key.tar
 t0=$SECONDS
-if [[ -f $system_tar ]]; then
-    log "Debian system from the cache ($system_tar)"
-else
+if ! cached "Debian system" "$system_tar"; then
     # An interrupted build starts again after a finished debootstrap (the marker names what it bootstrapped).
     if [[ ! -f "$work/debootstrapped-$system_key" ]]; then
         rm -rf "$root"; mkdir -p "$root"
@@ -137,9 +127,7 @@ cert="${PIP_CERT:-$(pip config get global.cert 2>/dev/null || true)}"
 venv_key=$(echo "$system_key $(key_of deploy/requirements-runtime.txt deploy/prune-venv.sh)" | sha256sum | cut -c1-16)
 venv_tar=$cache/venv-$venv_key.tar
 t0=$SECONDS
-if [[ -f $venv_tar ]]; then
-    log "venv from the cache ($venv_tar)"
-else
+if ! cached venv "$venv_tar"; then
     load_stage "$system_tar"
     mount_chroot
     [[ -f "$cert" ]] && cp "$cert" "$root/tmp/pip-cert.pem"
@@ -159,9 +147,7 @@ stage_done venv "$t0"
 kernels_key=$(echo "$venv_key $warm_sizes $(find dmpc -name '*.py' -print0 | sort -z | xargs -0 cat | sha256sum)" | sha256sum | cut -c1-16)
 kernels_tar=$cache/kernels-$kernels_key.tar
 t0=$SECONDS
-if [[ -f $kernels_tar ]]; then
-    log "CasADi kernels from the cache ($kernels_tar)"
-else
+if ! cached "CasADi kernels" "$kernels_tar"; then
     load_stage "$venv_tar"
     mount_chroot
     log "compiling the CasADi kernels for $warm_sizes (gcc under qemu-user; minutes)"
