@@ -183,8 +183,15 @@ def test_results_document_includes_the_paper_scale_run_only_when_there_is_one(tm
     text = write(sections, "dmpc reproduce all", out_root, docs, models=tmp_path)
     assert "## Table-h20 at the paper's scale" in text
     cells = len({(r["codec"], r["agents"]) for r in recs})
-    assert f"({len(recs)} runs in {cells} cells, {len(recs):.1f} worker-hours;" in text
+    assert f"({len(recs)} runs in {cells} cells, {len(recs):.1f} worker-hours," in text
+    assert "At full scale (200 scenarios at every N = 2..6): none yet; still partial: " in text
+    assert "shred (2 of 1000 runs)" in text
     assert text.count("| shred | 20 | all | 2 |") == 2  # the main table and the paper-scale one
+
+
+def test_full_scale_is_200_scenarios_at_every_n():
+    runs = _records("none", lambda n, s: 0.0, seeds=200) + _records("shred", lambda n, s: 0.0, seeds=200)[:-1]
+    assert results_doc.full_scale(runs) == (["none"], {"shred": 999})
 
 
 def _records(codec, value, horizon=20, agents=tuple(T_END_S), seeds=20):
@@ -234,3 +241,25 @@ def test_insert_section_replaces_an_earlier_one(tmp_path):
     results_doc.insert_section(docs, "B", ["## B", "", "new", ""])
     results_doc.insert_section(docs, "A", ["## A", "", "newer", ""])
     assert docs.read_text() == "# R\n\n## A\n\nnewer\n\n## B\n\nnew\n\n## Where and why we differ\n\nend\n"
+
+
+def test_a_killed_reproduce_writes_its_session_and_exits_as_killed(tmp_path):
+    """SIGTERM (how a long background run is stopped) ends `dmpc reproduce` as Ctrl-C does: the session's line is
+    written to sessions.jsonl, with the exit status of a SIGTERM (a real subprocess, one worker; the batch it was
+    in is lost, the finished ones are on disk: resuming: test_a_rerun_continues_where_the_last_one_stopped)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = [sys.executable, "-m", "services.cli", "reproduce", "table-h20", "--codecs", "none", "--agents", "2",
+            "--scenarios", "3", "--workers", "1", "--out", str(tmp_path)]
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+    line = proc.stderr.readline()  # "table-h20: 3 runs, 0 already done, 3 to go (1 workers)": in run_jobs now
+    assert "3 to go" in line, line
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    proc.stderr.close()
+    sessions = reproduce.read_records(tmp_path / "table-h20" / "sessions.jsonl")
+    assert len(sessions) == 1 and sessions[0]["runs"] == 0 and sessions[0]["runs_total"] == 3

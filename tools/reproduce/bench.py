@@ -33,7 +33,6 @@ from tools.reproduce.main import (
     read_records,
     wall_seconds_per_scenario,
 )
-from tools.reproduce.report import PAPER_SCALE_COMMAND
 
 PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
 
@@ -169,7 +168,8 @@ def measured_paper_scale(folder: Path, small_log: Path) -> list[str]:
     workers = max(s["workers"] for s in sessions)
     runs = Counter(r["agents"] for r in records)
     where = os.path.relpath(folder, ROOT)
-    rows = ["", f"Measured at the paper's scale: `{PAPER_SCALE_COMMAND}`, {len(records)} runs of",
+    command = f"dmpc reproduce table-h20 --codecs {' '.join(codecs)} --out {where}"
+    rows = ["", f"Measured at the paper's scale: `{command}`, {len(records)} runs of",
             f"{', '.join(codecs)} in {where}, {workers} workers: **{elapsed_min:.0f} minutes** elapsed "
             f"({len(sessions)} invocation(s), sessions.jsonl).",
             f"Projection to all {PAPER_CODECS} codecs: each N's minutes times the ratio (all codecs / these codecs) of",

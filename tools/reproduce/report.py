@@ -20,6 +20,7 @@ import multiprocessing as mp
 import os
 import platform
 import shutil
+import signal
 import sys
 import time
 from collections import Counter
@@ -207,20 +208,19 @@ def discussion(records: dict[str, list[dict]], models: Path, out_root: Path | No
         runs = min(Counter((r["codec"], r["agents"]) for r in h20).values())
         full = read_records(out_root / "paper-scale" / "table-h20" / "runs.jsonl") if out_root else []
         if full:
-            sessions = read_records(out_root / "paper-scale" / "table-h20" / "sessions.jsonl")
-            elapsed = sum(s["elapsed_s"] for s in sessions) / 60
+            hours = sum(r.get("wall_seconds", 0.0) for r in full) / 3600
             projected = sum(v[2] for v in paper_scale_minutes(full, h20, workers).values()) / 60
             means = "; ".join(f"{c} {_mean(full, codec=c):.1e} over {sum(r['codec'] == c for r in full)} runs against "
                               f"{_mean(h20, codec=c):.1e} over {sum(r['codec'] == c for r in h20)}"
                               for c in sorted({r["codec"] for r in full}))
             paras.append(
                 f"**Scale.** The tables above cap each cell with `--scenarios` ({runs} scenarios per N in table-h20 "
-                f"against the paper's 200). The paper's scale was run for {', '.join(sorted({r['codec'] for r in full}))} "
-                f"(the section above): {len(full)} runs in {elapsed:.0f} minutes on {workers} workers, which puts the "
-                f"whole table-h20 at about {projected:.1f} hours on this {os.cpu_count()}-core machine (BENCHMARKS.md; the "
-                "target was 1 hour, and BENCHMARKS.md shows that the compiled CasADi kernels alone take longer than "
-                f"that). Pooled means at 200 against 20 scenarios per N: {means}. Means over few runs are noisy where "
-                "the spread is wide (AE, and every codec's max).")
+                f"against the paper's {PAPER_SCENARIOS}). The paper's scale of table-h20 is a run of its own (the "
+                f"section above), {_scale_words(full)}: {len(full)} runs, {hours:.1f} worker-hours; the whole of it "
+                f"is about {projected:.1f} hours on this {os.cpu_count()}-core machine with {workers} workers "
+                "(BENCHMARKS.md; the target was 1 hour, and BENCHMARKS.md shows that the compiled CasADi kernels alone "
+                f"take longer than that). Pooled means at {PAPER_SCENARIOS} against {runs} scenarios per N: {means}. "
+                "Means over few runs are noisy where the spread is wide (AE, and every codec's max).")
         else:
             paras.append(
                 f"**Scale.** These tables were run with `--scenarios` capping each cell ({runs} scenarios per N in "
@@ -254,14 +254,28 @@ def _netns(out_root: Path) -> str:
     return lead + (text.split("\n", 1)[1] if text.startswith("# ") else text)
 
 
-# The paper's headline comparison at its scale: no reduction, SHRED and a variable-horizon codec (the best one at
-# H = 20 in the 20-scenario table when this was chosen).
-PAPER_SCALE_CODECS = ("none", "shred", "cell-lstm")
-PAPER_SCALE_COMMAND = f"dmpc reproduce table-h20 --codecs {' '.join(PAPER_SCALE_CODECS)} --out results/paper-scale"
+PAPER_SCENARIOS = 200  # per N in the paper's table-h20 (section 5)
+
+
+def full_scale(runs: list[dict]) -> tuple[list[str], dict[str, int]]:
+    """Returns the codecs with the paper's 200 scenarios at every N = 2..6 in `runs`, and {codec: runs} of the rest."""
+    per_cell = Counter((r["codec"], r["agents"]) for r in runs)
+    codecs = sorted({r["codec"] for r in runs})
+    complete = [c for c in codecs if all(per_cell[(c, n)] >= PAPER_SCENARIOS for n in T_END_S)]
+    return complete, {c: sum(per_cell[(c, n)] for n in T_END_S) for c in codecs if c not in complete}
+
+
+def _scale_words(runs: list[dict]) -> str:
+    complete, partial = full_scale(runs)
+    words = [f"at full scale ({PAPER_SCENARIOS} scenarios at every N = 2..6): {', '.join(complete) or 'none yet'}"]
+    if partial:
+        words.append("still partial: " + ", ".join(f"{c} ({n} of {PAPER_SCENARIOS * len(T_END_S)} runs)"
+                                                    for c, n in partial.items()))
+    return "; ".join(words)
 
 
 def _paper_scale(out_root: Path) -> str:
-    """Returns the table of the separate paper-scale run of table-h20 (PAPER_SCALE_COMMAND), if there is one."""
+    """Returns the table of the separate paper-scale run of table-h20 (its command below), if there is one."""
     folder = out_root / "paper-scale" / "table-h20"
     table, log = folder / "table-h20.md", folder / "runs.jsonl"
     if not table.exists() or not log.exists():
@@ -270,11 +284,11 @@ def _paper_scale(out_root: Path) -> str:
     cells = {(r["codec"], r["agents"]) for r in runs}
     hours = sum(r.get("wall_seconds", 0.0) for r in runs) / 3600
     text = table.read_text()
-    return (f"Run separately, at the paper's 200 scenarios per N, for the codecs of the paper's headline comparison (no "
-            "reduction, SHRED, and Cell LSTM for the variable-horizon codecs): "
-            f"`{PAPER_SCALE_COMMAND}` ({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours; "
-            "BENCHMARKS.md has its wall time).\n\n" + (text.split("\n", 1)[1].strip() if text.startswith("#") else text)
-            + "\n")
+    command = f"dmpc reproduce table-h20 --codecs {' '.join(PAPER_CODECS)} --out results/paper-scale"
+    return (f"Run separately, at the paper's {PAPER_SCENARIOS} scenarios per N, for the paper's codecs: `{command}` "
+            f"({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours, each run's wall time in its record; "
+            f"BENCHMARKS.md has the projection). At {_scale_words(runs).removeprefix('at ')}.\n\n"
+            + (text.split("\n", 1)[1].strip() if text.startswith("#") else text) + "\n")
 
 
 def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: Path, docs: Path,
@@ -315,6 +329,10 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
     return text
 
 
+def _exit_on_sigterm(signum: int, _frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def cli(argv: list[str]) -> int:
     """`dmpc reproduce NAME|figures|all ...`: runs the experiments (tools.reproduce.main.run) or the figures' runs;
     `all` does both and writes docs/RESULTS.md."""
@@ -339,7 +357,13 @@ def cli(argv: list[str]) -> int:
         insert_section(docs, IMPROVED_TITLE, lines)
         print(f"improved: section in {docs}", file=sys.stderr)
         return 0
-    sections = reproduce.run(args)
+    # A kill ends a long run as Ctrl-C does: the finished batches are on disk already, and run_jobs then stops its
+    # workers and writes the session's line (its wall time) to sessions.jsonl.
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    try:
+        sections = reproduce.run(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if args.name == "all":
         make_figures(Path(args.out), Path(args.docs), args.workers, {n: recs for n, (recs, _) in sections.items()})
         command = "dmpc reproduce all" + (f" --scenarios {args.scenarios}" if args.scenarios else "")
