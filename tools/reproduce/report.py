@@ -216,7 +216,7 @@ def discussion(records: dict[str, list[dict]], models: Path, out_root: Path | No
             paras.append(
                 f"**Scale.** The tables above cap each cell with `--scenarios` ({runs} scenarios per N in table-h20 "
                 f"against the paper's {PAPER_SCENARIOS}). The paper's scale of table-h20 is a run of its own (the "
-                f"section above), {_scale_words(full)}: {len(full)} runs, {hours:.1f} worker-hours; the whole of it "
+                f"section above), at {_scale_words(full)}: {len(full)} runs, {hours:.1f} worker-hours; the whole of it "
                 f"is about {projected:.1f} hours on this {os.cpu_count()}-core machine with {workers} workers "
                 "(BENCHMARKS.md; the target was 1 hour, and BENCHMARKS.md shows that the compiled CasADi kernels alone "
                 f"take longer than that). Pooled means at {PAPER_SCENARIOS} against {runs} scenarios per N: {means}. "
@@ -267,7 +267,7 @@ def full_scale(runs: list[dict]) -> tuple[list[str], dict[str, int]]:
 
 def _scale_words(runs: list[dict]) -> str:
     complete, partial = full_scale(runs)
-    words = [f"at full scale ({PAPER_SCENARIOS} scenarios at every N = 2..6): {', '.join(complete) or 'none yet'}"]
+    words = [f"full scale ({PAPER_SCENARIOS} scenarios at every N = 2..6): {', '.join(complete) or 'none yet'}"]
     if partial:
         words.append("still partial: " + ", ".join(f"{c} ({n} of {PAPER_SCENARIOS * len(T_END_S)} runs)"
                                                     for c, n in partial.items()))
@@ -287,7 +287,7 @@ def _paper_scale(out_root: Path) -> str:
     command = f"dmpc reproduce table-h20 --codecs {' '.join(PAPER_CODECS)} --out results/paper-scale"
     return (f"Run separately, at the paper's {PAPER_SCENARIOS} scenarios per N, for the paper's codecs: `{command}` "
             f"({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours, each run's wall time in its record; "
-            f"BENCHMARKS.md has the projection). At {_scale_words(runs).removeprefix('at ')}.\n\n"
+            f"BENCHMARKS.md has the projection). At {_scale_words(runs)}.\n\n"
             + (text.split("\n", 1)[1].strip() if text.startswith("#") else text) + "\n")
 
 
