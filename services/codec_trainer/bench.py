@@ -90,11 +90,12 @@ def variant_ratios(decode_us: dict[tuple[str, int], float]) -> list[str]:
     """Returns a line per scaled variant (`<name>-s`) comparing its batch-1 decode with its paper codec's, same H."""
     lines = []
     for (name, horizon), us in sorted(decode_us.items()):
-        base = decode_us.get((name.removesuffix(SCALED_SUFFIX), horizon))
-        if not name.endswith(SCALED_SUFFIX) or base is None:
+        paper = name.removesuffix(SCALED_SUFFIX)
+        base = decode_us.get((paper, horizon))
+        if paper == name or base is None:
             continue
         ratio = us / base
-        lines.append(f"- {name}: {us:.1f} us at H = {horizon} = {ratio:.2f}x {name[:-2]}'s {base:.1f} us; "
+        lines.append(f"- {name}: {us:.1f} us at H = {horizon} = {ratio:.2f}x {paper}'s {base:.1f} us; "
                      f"target {VARIANT_LIMIT}x {'met' if ratio <= VARIANT_LIMIT else 'NOT met'}")
     return _titled("Decode at batch 1 of the scale-equivariant variants against their paper codecs (the same graph "
                    "and two or three nodes more: services/codec_trainer/export.py):", lines)
