@@ -187,6 +187,20 @@ def test_results_document_includes_the_paper_scale_run_only_when_there_is_one(tm
     assert "At full scale (200 scenarios at every N = 2..6): none yet; still partial: " in text
     assert "shred (2 of 1000 runs)" in text
     assert text.count("| shred | 20 | all | 2 |") == 2  # the main table and the paper-scale one
+    assert "Pooled means at 200 against 2 scenarios per N: " in text
+    assert "; shred 1.5e-08 over 2 runs against 1.5e-08 over 2" in text
+    assert "| shred | 3600.00 | 1.00 |" in text  # the wall time per run (N = 2 only), hours on 2 workers
+
+
+def test_the_paper_scale_section_measures_wall_time_per_run_from_the_records():
+    runs = [{"codec": c, "agents": n, "wall_seconds": w} for c, n, w in
+            [("none", 2, 1800.0), ("none", 2, 5400.0), ("none", 6, 7200.0), ("shred", 2, 3600.0)]]
+    rows = results_doc.wall_table(runs, workers=2)
+    cells = {r.split(" | ")[0].lstrip("| "): r.strip("| ").split(" | ")[1:] for r in rows[4:]}
+    assert rows[2] == "| codec | N = 2 | N = 6 | hours on 2 workers |"
+    assert cells["none"] == ["3600.00", "7200.00", "2.00"]  # the mean of a cell; its seconds over 2 workers
+    assert cells["shred"] == ["3600.00", "", "0.50"]  # no N = 6 runs: an empty cell, not a zero
+    assert cells["all"] == ["7200.00", "7200.00", "2.50"]  # a scenario's cost over every codec
 
 
 def test_full_scale_is_200_scenarios_at_every_n():

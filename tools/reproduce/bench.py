@@ -28,13 +28,15 @@ from services.environment import configure_core
 from tools.reproduce.main import (
     ROOT,
     T_END_S,
+    codecs_for,
     full_scale_minutes,
     paper_scale_minutes,
     read_records,
     wall_seconds_per_scenario,
 )
+from tools.reproduce.report import wall_table
 
-PAPER_SCENARIOS, PAPER_CODECS = 200, 11  # table-h20: the paper's six codecs, none and four baselines
+PAPER_SCENARIOS = 200
 
 
 def batched_rate(agents: int, scenarios: int, duration_s: float, codec: str = "none") -> tuple[float, float]:
@@ -93,18 +95,19 @@ def _codec_spread(small: list[dict]) -> float:
 
 def where_the_time_goes(scenarios: int, workers: int, small: list[dict]) -> list[str]:
     """Returns rows: per N, CPU seconds per scenario of `none` and `shred` over whole runs, the share of the
-    native kernels, and the full-scale table-h20 projected from them (none once, shred for the other ten codecs)."""
+    native kernels, and the full-scale table-h20 projected from them (none once, shred for each other codec of table-h20)."""
     import multiprocessing as mp
 
     jobs = [(c, n, scenarios) for n in sorted(T_END_S, reverse=True) for c in ("none", "shred")]
     with mp.get_context("spawn").Pool(workers, initializer=configure_core) as pool:
         got = {(r["codec"], r["agents"]): r for r in pool.imap_unordered(whole_runs, jobs)}
+    codecs = len({r["codec"] for r in small}) or len(codecs_for(20))  # the codecs of table-h20
     rows = ["", f"Where the time goes: batched runs of {scenarios} scenarios over the paper's whole T_end, `none` and",
             f"`shred`, CPU time per scenario in one process each ({workers} at a time). `native` is the time inside the",
             "compiled CasADi kernels (dmpc.problem.kernel_seconds: the others' summary, the own-block derivatives",
             "with the exact Hessian, the line-search values, the convex-step values); the rest is numpy linear",
             "algebra, onnxruntime and Python. Full scale: the paper's 200 scenarios, `none` once and `shred`'s cost",
-            f"for each of the other {PAPER_CODECS - 1} codecs (in the 20-scenario runs below the costliest codec takes",
+            f"for each of the other {codecs - 1} codecs (in the 20-scenario runs below the costliest codec takes",
             f"{_codec_spread(small):.2f}x the cheapest), on {workers} workers.", "",
             "| N | T_end s | codec | CPU s per scenario | native share | derivatives | line search | convex step |",
             "|---|---|---|---|---|---|---|---|"]
@@ -117,7 +120,7 @@ def where_the_time_goes(scenarios: int, workers: int, small: list[dict]) -> list
             share = sum(nat.values()) / r["cpu_s"]
             rows.append(f"| {n} | {T_END_S[n]:.0f} | {c} | {r['cpu_s']:.2f} | {100 * share:.0f} % | "
                         + " | ".join(f"{100 * x / r['cpu_s']:.0f} %" for x in parts) + " |")
-            weight = 1 if c == "none" else PAPER_CODECS - 1
+            weight = 1 if c == "none" else codecs - 1
             total += weight * r["cpu_s"] * PAPER_SCENARIOS / workers / 60
             native_total += weight * sum(nat.values()) * PAPER_SCENARIOS / workers / 60
     rows += ["", f"Projected full-scale table-h20: {total:.0f} minutes on {workers} workers, of which the native kernels "
@@ -135,9 +138,17 @@ def where_the_time_goes(scenarios: int, workers: int, small: list[dict]) -> list
     return rows
 
 
+def small_run(log: Path) -> list[dict]:
+    """Returns the records of a capped table-h20 run in `log`: the seeds below the fewest runs of any cell (cells
+    seeded from the paper-scale run have more)."""
+    records = read_records(log)
+    fewest = min(Counter((r["codec"], r["agents"]) for r in records).values(), default=0)
+    return [r for r in records if r["seed"] < fewest]
+
+
 def measured_table_h20(log: Path) -> list[str]:
     """Returns rows with the wall time of the table-h20 runs in `log` and their scaling to the paper's 200 scenarios."""
-    records = read_records(log)
+    records = small_run(log)
     if not records:
         return []
     per_n = wall_seconds_per_scenario(records)
@@ -157,25 +168,28 @@ def measured_table_h20(log: Path) -> list[str]:
 
 
 def measured_paper_scale(folder: Path, small_log: Path) -> list[str]:
-    """Returns rows with the measured wall time of the paper-scale table-h20 run in `folder` (some codecs at 200
-    scenarios per N), and its projection to every codec with the codecs' cost ratios of the runs in small_log."""
-    records, small = read_records(folder / "runs.jsonl"), read_records(small_log)
+    """Returns rows with the measured wall time of the paper-scale table-h20 run in `folder` (the paper's codecs at
+    200 scenarios per N: each run's wall_seconds, and the invocations' elapsed time in sessions.jsonl), and its
+    projection to every codec of the smaller run in small_log with the codecs' cost ratios there."""
+    records, small = read_records(folder / "runs.jsonl"), small_run(small_log)
     sessions = read_records(folder / "sessions.jsonl")
-    if not records or not sessions:
+    if not records:
         return []
     codecs = sorted({r["codec"] for r in records})
-    elapsed_min = sum(s["elapsed_s"] for s in sessions) / 60
-    workers = max(s["workers"] for s in sessions)
-    runs = Counter(r["agents"] for r in records)
+    everyone = len({r["codec"] for r in small}) or len(codecs)
+    workers = max((s["workers"] for s in sessions), default=2)
     where = os.path.relpath(folder, ROOT)
-    command = f"dmpc reproduce table-h20 --codecs {' '.join(codecs)} --out {where}"
-    rows = ["", f"Measured at the paper's scale: `{command}`, {len(records)} runs of",
-            f"{', '.join(codecs)} in {where}, {workers} workers: **{elapsed_min:.0f} minutes** elapsed "
-            f"({len(sessions)} invocation(s), sessions.jsonl).",
-            f"Projection to all {PAPER_CODECS} codecs: each N's minutes times the ratio (all codecs / these codecs) of",
-            f"worker seconds per run in {os.path.relpath(small_log, ROOT)}:", "",
-            f"| N | T_end s | runs | worker seconds per run (mean over {', '.join(codecs)}) | minutes | "
-            f"ratio | projected minutes, {PAPER_CODECS} codecs |", "|---|---|---|---|---|---|---|"]
+    command = f"dmpc reproduce table-h20 --codecs {' '.join(codecs)} --out {os.path.relpath(folder.parent, ROOT)}"
+    logged = sum(s["runs"] for s in sessions)
+    rows = ["", f"Measured at the paper's scale: `{command}`, {len(records)} runs of", f"{', '.join(codecs)} in {where}, "
+            f"{sum(r.get('wall_seconds', 0.0) for r in records) / 3600:.1f} worker-hours (the records' wall_seconds); "
+            f"the invocations in sessions.jsonl ran {logged} of them in {sum(s['elapsed_s'] for s in sessions) / 60:.0f} "
+            f"minutes on {workers} workers (earlier sittings predate that log).",
+            f"Projection to all {everyone} codecs of {os.path.relpath(small_log, ROOT)}: each N's minutes times the "
+            "ratio (all codecs / these codecs) of worker seconds per run there:", "",
+            f"| N | T_end s | runs | worker seconds per run (mean over {len(codecs)} codecs) | minutes on {workers} workers | "
+            f"ratio | projected minutes, {everyone} codecs |", "|---|---|---|---|---|---|---|"]
+    runs = Counter(r["agents"] for r in records)
     per_run = wall_seconds_per_scenario(records)
     scale = paper_scale_minutes(records, small, workers)
     for n, (minutes, ratio, projected) in scale.items():
@@ -183,7 +197,7 @@ def measured_paper_scale(folder: Path, small_log: Path) -> list[str]:
                     f"{ratio:.2f} | {projected:.0f} |")
     total, projected = (sum(v[i] for v in scale.values()) for i in (0, 2))
     rows.append(f"| all | | {len(records)} | | {total:.0f} | | {projected:.0f} (target: 60) |")
-    return rows
+    return rows + [""] + wall_table(records, workers)
 
 
 def markdown(quick: bool) -> list[str]:
@@ -202,7 +216,7 @@ def markdown(quick: bool) -> list[str]:
         print(rows[-1], file=sys.stderr)
     workers = min(2, os.cpu_count() or 1)
     small = ROOT / "results" / "table-h20" / "runs.jsonl"
-    rows += where_the_time_goes(1 if quick else 16, workers, read_records(small))
+    rows += where_the_time_goes(1 if quick else 16, workers, small_run(small))
     return rows + measured_table_h20(small) + measured_paper_scale(ROOT / "results" / "paper-scale" / "table-h20", small)
 
 

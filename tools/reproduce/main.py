@@ -105,7 +105,8 @@ class Job:
         return cls(**{k: record[k] for k in cls.__dataclass_fields__ if k in record})
 
 
-def _codecs(horizon: int) -> list[str]:
+def codecs_for(horizon: int) -> list[str]:
+    """Returns the registered codecs that support horizon H (the ones whose models load here)."""
     from dmpc.codec import CodecError, codec_names, make_codec
 
     names = []
@@ -125,7 +126,7 @@ def jobs_for(name: str, scenarios: int | None, codecs: list[str] | None) -> list
         return min(paper, scenarios) if scenarios else paper
 
     def pick(horizon: int) -> list[str]:
-        have = _codecs(horizon)
+        have = codecs_for(horizon)
         return [c for c in have if not codecs or c in codecs]
 
     if name == "table-h20":
@@ -276,8 +277,8 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     return [done[j.key] for j in jobs]
 
 
-def wall_seconds_per_scenario(records: list[dict]) -> dict[int, float]:
-    """Returns {N: wall seconds one scenario costs over all codecs}: the mean wall_seconds per (codec, N), summed.
+def wall_seconds_per_run(records: list[dict]) -> dict[tuple[str, int], float]:
+    """Returns {(codec, N): mean wall_seconds of its runs}.
 
     A run's wall_seconds is its batch's wall time divided by the batch size, in a worker sharing the machine with
     the others, so this times the scenarios per cell, divided by the workers, is an experiment's wall time.
@@ -285,9 +286,14 @@ def wall_seconds_per_scenario(records: list[dict]) -> dict[int, float]:
     cells: dict[tuple[str, int], list[float]] = {}
     for r in records:
         cells.setdefault((r["codec"], r["agents"]), []).append(r.get("wall_seconds", 0.0))
+    return {cell: float(np.mean(secs)) for cell, secs in sorted(cells.items(), key=lambda kv: (kv[0][1], kv[0][0]))}
+
+
+def wall_seconds_per_scenario(records: list[dict]) -> dict[int, float]:
+    """Returns {N: wall seconds one scenario costs over all codecs}: the mean wall_seconds per (codec, N), summed."""
     out: dict[int, float] = {}
-    for (_, n), secs in sorted(cells.items(), key=lambda kv: kv[0][1]):
-        out[n] = out.get(n, 0.0) + float(np.mean(secs))
+    for (_, n), secs in wall_seconds_per_run(records).items():
+        out[n] = out.get(n, 0.0) + secs
     return out
 
 

@@ -45,6 +45,7 @@ from tools.reproduce.main import (
     full_scale_minutes,
     paper_scale_minutes,
     read_records,
+    wall_seconds_per_run,
 )
 
 PAPER_SCALE = {"table-h20": "200 scenarios per N", "table-horizons": "the H = 20 test scenarios (N = 2..4) per H",
@@ -210,16 +211,19 @@ def discussion(records: dict[str, list[dict]], models: Path, out_root: Path | No
         if full:
             hours = sum(r.get("wall_seconds", 0.0) for r in full) / 3600
             projected = sum(v[2] for v in paper_scale_minutes(full, h20, workers).values()) / 60
+            n_all = len({r["codec"] for r in h20})
             means = "; ".join(f"{c} {_mean(full, codec=c):.1e} over {sum(r['codec'] == c for r in full)} runs against "
                               f"{_mean(h20, codec=c):.1e} over {sum(r['codec'] == c for r in h20)}"
                               for c in sorted({r["codec"] for r in full}))
             paras.append(
                 f"**Scale.** The tables above cap each cell with `--scenarios` ({runs} scenarios per N in table-h20 "
                 f"against the paper's {PAPER_SCENARIOS}). The paper's scale of table-h20 is a run of its own (the "
-                f"section above), at {_scale_words(full)}: {len(full)} runs, {hours:.1f} worker-hours; the whole of it "
-                f"is about {projected:.1f} hours on this {os.cpu_count()}-core machine with {workers} workers "
-                "(BENCHMARKS.md; the target was 1 hour, and BENCHMARKS.md shows that the compiled CasADi kernels alone "
-                f"take longer than that). Pooled means at {PAPER_SCENARIOS} against {runs} scenarios per N: {means}. "
+                f"section above), at {_scale_words(full)}: {len(full)} runs, {hours:.1f} worker-hours "
+                f"({hours / workers:.1f} hours on {workers} workers); every codec of the table above at that scale "
+                f"(the {n_all} of table-h20) would take about {projected:.1f} hours on this {os.cpu_count()}-core "
+                f"machine with {workers} workers (BENCHMARKS.md; the target was 1 hour, and BENCHMARKS.md shows that "
+                f"the compiled CasADi kernels alone take longer than that). Pooled means at {PAPER_SCENARIOS} against "
+                f"{runs} scenarios per N: {means}. "
                 "Means over few runs are noisy where the spread is wide (AE, and every codec's max).")
         else:
             paras.append(
@@ -286,9 +290,34 @@ def _paper_scale(out_root: Path) -> str:
     text = table.read_text()
     command = f"dmpc reproduce table-h20 --codecs {' '.join(PAPER_CODECS)} --out results/paper-scale"
     return (f"Run separately, at the paper's {PAPER_SCENARIOS} scenarios per N, for the paper's codecs: `{command}` "
-            f"({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours, each run's wall time in its record; "
-            f"BENCHMARKS.md has the projection). At {_scale_words(runs)}.\n\n"
-            + (text.split("\n", 1)[1].strip() if text.startswith("#") else text) + "\n")
+            f"({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours, each run's wall time in its record). "
+            f"At {_scale_words(runs)}.\n\n"
+            + (text.split("\n", 1)[1].strip() if text.startswith("#") else text) + "\n\n"
+            + "\n".join(wall_table(runs, _workers(folder))) + "\n")
+
+
+def _workers(folder: Path) -> int:
+    """Returns the most workers any invocation of the run in `folder` had (sessions.jsonl; 2 without one)."""
+    return max((s.get("workers", 2) for s in read_records(folder / "sessions.jsonl")), default=2)
+
+
+def wall_table(runs: list[dict], workers: int) -> list[str]:
+    """Returns markdown rows of the measured wall time per run: a row per codec, a column per N, and the codec's
+    hours on `workers` (its worker seconds summed, over the workers)."""
+    per_run = wall_seconds_per_run(runs)
+    agents = sorted({n for _, n in per_run})
+    rows = [f"Measured wall time per run, seconds (the mean `wall_seconds` of a cell's records: a batch's wall time "
+            f"over its size, {workers} workers sharing the machine), and each codec's hours on {workers} workers:", "",
+            "| codec | " + " | ".join(f"N = {n}" for n in agents) + f" | hours on {workers} workers |",
+            "|---|" + "---|" * (len(agents) + 1)]
+    for codec in sorted({c for c, _ in per_run}):
+        secs = sum(r.get("wall_seconds", 0.0) for r in runs if r["codec"] == codec)
+        rows.append(f"| {codec} | " + " | ".join(f"{per_run[(codec, n)]:.2f}" if (codec, n) in per_run else ""
+                                                    for n in agents) + f" | {secs / 3600 / workers:.2f} |")
+    secs = sum(r.get("wall_seconds", 0.0) for r in runs)
+    rows.append("| all | " + " | ".join(f"{sum(v for (_, m), v in per_run.items() if m == n):.2f}" for n in agents)
+                + f" | {secs / 3600 / workers:.2f} |")
+    return rows
 
 
 def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: Path, docs: Path,
