@@ -187,6 +187,10 @@ def test_results_document_includes_the_paper_scale_run_only_when_there_is_one(tm
     assert "At full scale (200 scenarios at every N = 2..6): none yet; still partial: " in text
     assert "shred (2 of 1000 runs)" in text
     assert text.count("| shred | 20 | all | 2 |") == 2  # the main table and the paper-scale one
+    extra = sorted({r["codec"] for r in recs} - set(results_doc.PAPER_CODECS))  # dct10 and the -s variants
+    assert "dct10" in extra
+    assert (f"for the paper's codecs and {', '.join(extra)}: `dmpc reproduce table-h20 --codecs "
+            f"{' '.join([*results_doc.PAPER_CODECS, *extra])} --out results/paper-scale`") in text  # all are named
     assert "Pooled means at 200 against 2 scenarios per N: " in text
     assert "; shred 1.5e-08 over 2 runs against 1.5e-08 over 2" in text
     assert "| shred | 3600.00 | 1.00 |" in text  # the wall time per run (N = 2 only), hours on 2 workers

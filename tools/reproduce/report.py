@@ -288,8 +288,10 @@ def _paper_scale(out_root: Path) -> str:
     cells = {(r["codec"], r["agents"]) for r in runs}
     hours = sum(r.get("wall_seconds", 0.0) for r in runs) / 3600
     text = table.read_text()
-    command = f"dmpc reproduce table-h20 --codecs {' '.join(PAPER_CODECS)} --out results/paper-scale"
-    return (f"Run separately, at the paper's {PAPER_SCENARIOS} scenarios per N, for the paper's codecs: `{command}` "
+    extra = sorted({r["codec"] for r in runs} - set(PAPER_CODECS))
+    command = f"dmpc reproduce table-h20 --codecs {' '.join([*PAPER_CODECS, *extra])} --out results/paper-scale"
+    whose = "the paper's codecs" + (f" and {', '.join(extra)}" if extra else "")
+    return (f"Run separately, at the paper's {PAPER_SCENARIOS} scenarios per N, for {whose}: `{command}` "
             f"({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours, each run's wall time in its record). "
             f"At {_scale_words(runs)}.\n\n"
             + (text.split("\n", 1)[1].strip() if text.startswith("#") else text) + "\n\n"
