@@ -32,6 +32,7 @@ from tools.reproduce.main import (
     full_scale_minutes,
     paper_scale_minutes,
     read_records,
+    session_workers,
     wall_seconds_per_scenario,
 )
 from tools.reproduce.report import wall_table
@@ -177,7 +178,7 @@ def measured_paper_scale(folder: Path, small_log: Path) -> list[str]:
         return []
     codecs = sorted({r["codec"] for r in records})
     everyone = len({r["codec"] for r in small}) or len(codecs)
-    workers = max((s["workers"] for s in sessions), default=2)
+    workers = session_workers(folder)
     where = os.path.relpath(folder, ROOT)
     command = f"dmpc reproduce table-h20 --codecs {' '.join(codecs)} --out {os.path.relpath(folder.parent, ROOT)}"
     logged = sum(s["runs"] for s in sessions)

@@ -277,6 +277,11 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     return [done[j.key] for j in jobs]
 
 
+
+def session_workers(folder: Path, default: int = 2) -> int:
+    """Returns the most workers any invocation of `run_jobs` on the log in `folder` had (its sessions.jsonl)."""
+    return max((s.get("workers", default) for s in read_records(folder / "sessions.jsonl")), default=default)
+
 def wall_seconds_per_run(records: list[dict]) -> dict[tuple[str, int], float]:
     """Returns {(codec, N): mean wall_seconds of its runs}.
 

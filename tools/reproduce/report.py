@@ -45,6 +45,7 @@ from tools.reproduce.main import (
     full_scale_minutes,
     paper_scale_minutes,
     read_records,
+    session_workers,
     wall_seconds_per_run,
 )
 
@@ -279,28 +280,23 @@ def _scale_words(runs: list[dict]) -> str:
 
 
 def _paper_scale(out_root: Path) -> str:
-    """Returns the table of the separate paper-scale run of table-h20 (its command below), if there is one."""
+    """Returns the table of the separate paper-scale run of table-h20 (its command below), if there is one; its
+    tables are made again from every record of the run, whichever codecs its last invocation had."""
     folder = out_root / "paper-scale" / "table-h20"
-    table, log = folder / "table-h20.md", folder / "runs.jsonl"
-    if not table.exists() or not log.exists():
+    runs = read_records(folder / "runs.jsonl")
+    if not runs:
         return ""
-    runs = read_records(log)
     cells = {(r["codec"], r["agents"]) for r in runs}
     hours = sum(r.get("wall_seconds", 0.0) for r in runs) / 3600
-    text = table.read_text()
+    text = reproduce.report("table-h20", runs, folder)
     extra = sorted({r["codec"] for r in runs} - set(PAPER_CODECS))
     command = f"dmpc reproduce table-h20 --codecs {' '.join([*PAPER_CODECS, *extra])} --out results/paper-scale"
     whose = "the paper's codecs" + (f" and {', '.join(extra)}" if extra else "")
     return (f"Run separately, at the paper's {PAPER_SCENARIOS} scenarios per N, for {whose}: `{command}` "
             f"({len(runs)} runs in {len(cells)} cells, {hours:.1f} worker-hours, each run's wall time in its record). "
             f"At {_scale_words(runs)}.\n\n"
-            + (text.split("\n", 1)[1].strip() if text.startswith("#") else text) + "\n\n"
-            + "\n".join(wall_table(runs, _workers(folder))) + "\n")
-
-
-def _workers(folder: Path) -> int:
-    """Returns the most workers any invocation of the run in `folder` had (sessions.jsonl; 2 without one)."""
-    return max((s.get("workers", 2) for s in read_records(folder / "sessions.jsonl")), default=2)
+            + text.split("\n", 1)[1].strip() + "\n\n"
+            + "\n".join(wall_table(runs, session_workers(folder))) + "\n")
 
 
 def wall_table(runs: list[dict], workers: int) -> list[str]:
@@ -341,8 +337,8 @@ def write(sections: dict[str, tuple[list[dict], str]], command: str, out_root: P
         if name == "table-h20":
             lines += [f"T_end per N: {', '.join(f'{n}: {t:.0f} s' for n, t in T_END_S.items())}; H = 20, p_bar = 3; "
                       "mean/max/min over the runs of each cell; the `all` rows pool N as the paper's table does.", ""]
-            if _paper_scale(out_root):
-                lines += ["## Table-h20 at the paper's scale", "", _paper_scale(out_root), ""]
+            if full_scale_text := _paper_scale(out_root):
+                lines += ["## Table-h20 at the paper's scale", "", full_scale_text, ""]
         if name == "table-horizons":
             lines += [f"H in {HORIZONS}; the paper's numbers beside ours (`<1e-16` as the paper prints it).", ""]
         if name == "cdf-y":
