@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export PYTHONDONTWRITEBYTECODE := 1
 
 .PHONY: setup demo simulate test lint bench models models-paper models-quick schemas swarm images e2e secrets reproduce system-deps clean \
-	pi-image pi-image-test
+	pi-image pi-image-test grafana-password
 
 setup: $(STAMP)
 
@@ -81,6 +81,12 @@ secrets:
 # Last stdout line: one JSON object. Not part of `make test` (needs root and a Docker engine).
 e2e: setup
 	$(PY) -m tools.e2e
+
+# Grafana reads GRAFANA_ADMIN_PASSWORD only when its volume is new. After changing it in .env: recreate the container
+# with the new value, then write it into Grafana's database (through stdin: it never appears in a process list).
+grafana-password:
+	docker compose up -d grafana
+	docker compose exec -T grafana sh -c 'printf %s "$$GF_SECURITY_ADMIN_PASSWORD" | grafana cli --homepath /usr/share/grafana admin reset-admin-password --password-from-stdin'
 
 clean:
 	rm -rf build runs .pytest_cache

@@ -66,7 +66,6 @@ x-dmpc: &dmpc
     timeout: 3s
     retries: 5
     start_period: 60s
-    start_interval: 1s
 
 # The swarm's public codec-signing key: agents refuse bundles it did not sign.
 x-codec-key: &codec-key
@@ -95,31 +94,29 @@ x-agent: &agent
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    # router.json5 of `dmpc secure init`: TLS with client certificates, users.txt (relative: working_dir), the
-    # access-control policy, and the REST plugin on the container's loopback for the health check.
+    # router.json5 of `dmpc secure init`: TLS with client certificates, users.txt (relative: working_dir) and the
+    # access-control policy. No REST plugin: its session is local to the router, where access control does not
+    # apply, so it would be a publish API on the swarm's keys without an identity. The container holds only what
+    # zenohd reads.
     command: ["-c", "/run/secrets/router.json5"]
     working_dir: /run/secrets
-    environment:  # read by the offline router's health check (dmpc health zenoh), not by zenohd
-      DMPC_CONNECT: tls/localhost:7447
-      DMPC_ZENOH_CONFIG: /run/secrets/monitor.json5
     init: true
     restart: unless-stopped
     logging: *logging
     secrets:
       - router.json5
       - users.txt
-      - source: zenoh-monitor
-        target: monitor.json5
     ports:
       - "7447:7447"  # robots on the LAN connect here (deploy/pi/README.md)
     healthcheck:
-      # REST plugin (port 8000, inside the network only): answers once the router runs.
-      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
+      # Healthy once the router listens on 7447 (0x1D17 in the kernel's socket table, state 0A = LISTEN): the
+      # image's shell and grep (busybox in zenohd's Alpine image, Debian's in the offline router), no credentials
+      # and no plugin. Tested against a real listener in tests/test_deploy.py.
+      test: ["CMD-SHELL", "grep -qiE ':1D17 [0-9A-F]+:0000 0A' /proc/net/tcp /proc/net/tcp6"]
       interval: 5s
       timeout: 3s
       retries: 5
       start_period: 10s
-      start_interval: 1s
 
   codec-server:
     <<: *dmpc
@@ -146,7 +143,6 @@ services:
       timeout: 8s
       retries: 5
       start_period: 30s
-      start_interval: 1s
 
   # The live codec trainer (profile `trainer`; image `deploy/images.sh --trainer`, with torch): records the plans
   # the agents sample (DMPC_SAMPLE_EVERY) and the plans of `none` runs, trains a new version of DMPC_TRAINER_CODEC
@@ -265,7 +261,6 @@ services:
       timeout: 3s
       retries: 5
       start_period: 10s
-      start_interval: 1s
 
   grafana:
     image: grafana/grafana:12.1.0
@@ -273,12 +268,16 @@ services:
     logging: *logging
     environment:
       GF_SECURITY_ADMIN_USER: admin
+      # Grafana sets it only when the grafana-data volume is new; `make grafana-password` rotates it later.
       GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD (see .env.example)}
       GF_AUTH_ANONYMOUS_ENABLED: "true"
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
       GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/dmpc/dashboards/dmpc.json
+    # Only the two provisioning folders we fill: mounting all of provisioning/ would hide the image's own
+    # (empty) plugins/, alerting/, notifiers/ and access-control/, and Grafana logs an error for each at start.
     volumes:
-      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/provisioning/datasources:/etc/grafana/provisioning/datasources:ro
+      - ./deploy/grafana/provisioning/dashboards:/etc/grafana/provisioning/dashboards:ro
       - ./deploy/grafana/dashboards:/etc/dmpc/dashboards:ro
       - grafana-data:/var/lib/grafana
     ports:
@@ -292,7 +291,6 @@ services:
       timeout: 3s
       retries: 10
       start_period: 20s
-      start_interval: 1s
 
 # `make secrets` (dmpc secure init) writes them; each container mounts only its own, read-only.
 secrets:
@@ -304,8 +302,6 @@ secrets:
     file: ${DMPC_SECRETS:-./secrets}/codec-signing.pub
   codec-signing-key:  # the trainer's only: it signs new codec versions
     file: ${DMPC_SECRETS:-./secrets}/codec-signing.key
-  zenoh-monitor:
-    file: ${DMPC_SECRETS:-./secrets}/clients/monitor.json5
   zenoh-codec-server:
     file: ${DMPC_SECRETS:-./secrets}/clients/codec-server.json5
   zenoh-metrics:

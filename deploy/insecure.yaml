@@ -12,9 +12,6 @@ services:
   router:
     command: ["-c", "/etc/zenoh/router.json5"]
     working_dir: /
-    environment:
-      DMPC_CONNECT: tcp/127.0.0.1:7447
-      DMPC_ZENOH_CONFIG: ""
     secrets: !reset []
     volumes:
       - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro

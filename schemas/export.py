@@ -40,7 +40,7 @@ def schemas() -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    args = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     args.add_argument("--check", action="store_true", help="only check that the files are up to date")
     check = args.parse_args(argv).check
     stale = []

@@ -53,18 +53,19 @@ class _Parser(argparse.ArgumentParser):
 
 
 def parser() -> argparse.ArgumentParser:
-    top = _Parser(prog="dmpc", description="Distributed MPC of robot formations with learned communication codecs.")
+    top = _Parser(allow_abbrev=False,
+                  prog="dmpc", description="Distributed MPC of robot formations with learned communication codecs.")
     top.add_argument("--version", action="version", version=f"dmpc {_version()}")
     sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    sim = sub.add_parser("simulate", help="run the closed loop in one process (agents, codec, channel, plant)")
+    sim = sub.add_parser("simulate", allow_abbrev=False, help="run the closed loop in one process (agents, codec, channel, plant)")
     add_simulation_arguments(sim)
     sim.add_argument("--out", help="write summary.json and trajectory.csv into this folder")
     sim.add_argument("--plot", action="store_true", help="also draw the plots into --out")
     add_progress_arguments(sim)
-    plot = sub.add_parser("plot", help="draw trajectories and value function of a run folder (PNG)")
+    plot = sub.add_parser("plot", allow_abbrev=False, help="draw trajectories and value function of a run folder (PNG)")
     plot.add_argument("run_dir", help="a run folder of dmpc simulate or dmpc swarm")
     for name, (_, _, text) in SERVICE_COMMANDS.items():
-        sub.add_parser(name, help=text, add_help=False)
+        sub.add_parser(name, allow_abbrev=False, help=text, add_help=False)
     return top
 
 

@@ -81,9 +81,10 @@ def check(prometheus: str, dashboard: dict, variables: dict[str, str] | None = N
 
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc dashboard`."""
-    p = argparse.ArgumentParser(prog="dmpc dashboard", description="check the Grafana dashboard against Prometheus")
+    p = argparse.ArgumentParser(allow_abbrev=False,
+                                prog="dmpc dashboard", description="check the Grafana dashboard against Prometheus")
     sub = p.add_subparsers(dest="command", required=True)
-    c = sub.add_parser("check", help="run every panel's queries; print which panels have data")
+    c = sub.add_parser("check", allow_abbrev=False, help="run every panel's queries; print which panels have data")
     c.add_argument("--prometheus", default="http://127.0.0.1:9090", help="Prometheus base URL")
     c.add_argument("--dashboard", type=Path, default=DASHBOARD, help="Grafana dashboard JSON")
     c.add_argument("--swarm", default=None, help="value of $swarm (default: All)")

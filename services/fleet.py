@@ -140,16 +140,33 @@ class Fleet:
         }
 
 
+# The oldest engine API an agent container needs (Docker Engine 20.10; deploy/offline/engine.sh checks the same for
+# compose): the SDK speaks the engine's own version, so an older engine is refused here, before anything starts.
+MIN_ENGINE_API = "1.41"
+
+
+def _api_tuple(version: str) -> tuple[int, ...]:
+    return tuple(int(part) for part in version.split("."))
+
+
 def client(docker_host: str):
-    """Returns a Docker client of one host; raises FleetError when it does not answer."""
+    """Returns a Docker client of one host; raises FleetError when it does not answer or its engine is too old."""
     import docker
 
     try:
         c = docker.DockerClient(base_url=docker_host, use_ssh_client=docker_host.startswith("ssh://"), timeout=120)
         c.ping()
-        return c
     except docker.errors.DockerException as err:
         raise FleetError(f"{docker_host}: {err}") from None
+    check_engine(docker_host, c.api.api_version)
+    return c
+
+
+def check_engine(docker_host: str, api_version: str) -> None:
+    """Returns nothing when the engine's API is MIN_ENGINE_API or newer; raises FleetError saying what is needed."""
+    if _api_tuple(api_version) < _api_tuple(MIN_ENGINE_API):
+        raise FleetError(f"{docker_host}: its Docker engine speaks API {api_version}; the agent needs API "
+                         f"{MIN_ENGINE_API} (Docker Engine 20.10) or later: upgrade the engine on that host")
 
 
 def ensure_image(host_client, image: str, tar: Path | None, local=None) -> str:
@@ -246,15 +263,17 @@ def stop(fleet: Fleet) -> list[dict]:
 
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc fleet`."""
-    p = argparse.ArgumentParser(prog="dmpc fleet", description="run the agents of a fleet file on their Docker hosts")
+    p = argparse.ArgumentParser(allow_abbrev=False,
+                                prog="dmpc fleet", description="run the agents of a fleet file on their Docker hosts")
     sub = p.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("deploy", help="load the image where missing, start or replace every agent, wait for health")
+    d = sub.add_parser("deploy", allow_abbrev=False,
+                       help="load the image where missing, start or replace every agent, wait for health")
     d.add_argument("fleet", type=Path, help="fleet file (TOML), e.g. deploy/pi/fleet.example.toml")
     d.add_argument("--tar", type=Path, default=None, help="image archive to load (deploy/pi/build.sh); "
                    "default: stream the image from this machine's engine")
     d.add_argument("--wait-s", type=float, default=180.0, help="longest wait for every agent to be healthy")
     for name, text in (("status", "state and health of every agent's container"), ("stop", "remove every agent's container")):
-        s = sub.add_parser(name, help=text)
+        s = sub.add_parser(name, allow_abbrev=False, help=text)
         s.add_argument("fleet", type=Path, help="fleet file (TOML)")
     return p
 

@@ -58,12 +58,12 @@ def zenoh_up(connect: list[str], swarm: str, alive: str | None, timeout_s: float
 
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc health`."""
-    p = argparse.ArgumentParser(prog="dmpc health", description="exit 0 when a service is up")
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="dmpc health", description="exit 0 when a service is up")
     sub = p.add_subparsers(dest="what", required=True)
-    m = sub.add_parser("metrics", help="the service's Prometheus endpoint answers")
+    m = sub.add_parser("metrics", allow_abbrev=False, help="the service's Prometheus endpoint answers")
     m.add_argument("--port", type=int, default=int(os.environ.get("DMPC_METRICS_PORT", "9100")),
                    help="the service's Prometheus port (default DMPC_METRICS_PORT, else 9100)")
-    z = sub.add_parser("zenoh", help="a Zenoh router answers (and, with --alive, a service is alive on it)")
+    z = sub.add_parser("zenoh", allow_abbrev=False, help="a Zenoh router answers (and, with --alive, a service is alive on it)")
     z.add_argument("--connect", default=os.environ.get("DMPC_CONNECT", "tcp/127.0.0.1:7447"),
                    help="endpoints, comma-separated (default DMPC_CONNECT)")
     z.add_argument("--swarm", default=os.environ.get("DMPC_SWARM", "default"), help="swarm name (default DMPC_SWARM)")

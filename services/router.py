@@ -45,7 +45,7 @@ def router_config(config: Path | None, listen: list[str], multicast_scouting: bo
 
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc router`."""
-    p = argparse.ArgumentParser(prog="dmpc router", description="Zenoh router for a swarm")
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="dmpc router", description="Zenoh router for a swarm")
     env = os.environ.get("DMPC_ZENOH_CONFIG")
     p.add_argument("-c", "--zenoh-config", "--config", dest="config", type=Path, default=Path(env) if env else None,
                    help="Zenoh config file (JSON5), e.g. deploy/zenoh/router.json5 or the router.json5 of "

@@ -118,10 +118,10 @@ def router_config(swarm: str, agents: int, ca_pem: bytes, key_pem: bytes, cert_p
             "auth": {"usrpwd": {"dictionary_file": "users.txt"}},
         },
         "access_control": access_control(swarm, agents),
-        # zenohd (compose.yaml's official router image): its REST plugin answers the container's health check on
-        # the container's loopback only, and the admin space is read-only. The Python router ignores plugins.
+        # A read-only admin space and no plugins: zenohd's REST plugin would open a session local to the router,
+        # where access control does not apply (it covers remote transports only), i.e. a publish API on the swarm's
+        # keys for anything that reaches its HTTP port. compose.yaml checks the router's health from its listener.
         "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
-        "plugins": {"rest": {"http_port": "127.0.0.1:8000"}},
     }
 
 
@@ -215,9 +215,10 @@ def init(swarm: str, agents: int, out: Path, routers: list[str], days: int = 365
 
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc secure`."""
-    p = argparse.ArgumentParser(prog="dmpc secure", description="credentials of a secured swarm")
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="dmpc secure", description="credentials of a secured swarm")
     sub = p.add_subparsers(dest="command", required=True)
-    i = sub.add_parser("init", help="write a CA, certificates, passwords, Zenoh configs and the codec signing key")
+    i = sub.add_parser("init", allow_abbrev=False,
+                       help="write a CA, certificates, passwords, Zenoh configs and the codec signing key")
     i.add_argument("--swarm", required=True, help="swarm name (keys dmpc/<swarm>/...)")
     i.add_argument("--agents", type=int, required=True, help="number of agents N (identities agent-0..N-1)")
     i.add_argument("--out", type=Path, required=True, help="folder to write (must be empty unless --force)")
@@ -229,7 +230,7 @@ def parser() -> argparse.ArgumentParser:
     i.add_argument("--no-models", action="store_true", help="do not copy and sign the shipped codec bundles into --out/models")
     i.add_argument("--owner", default=None, metavar="UID:GID",
                    help="chown every file (root only), e.g. 10001:10001, the user of the dmpc containers")
-    g = sub.add_parser("sign-codecs", help="sign every codec bundle in a models folder (writes manifest.sig)")
+    g = sub.add_parser("sign-codecs", allow_abbrev=False, help="sign every codec bundle in a models folder (writes manifest.sig)")
     g.add_argument("--key", type=Path, required=True, help="codec-signing.key of `dmpc secure init`")
     g.add_argument("--models", type=Path, default=None, help="folder of bundles (default: the shipped models/)")
     return p

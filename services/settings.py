@@ -137,7 +137,7 @@ class _Parser(argparse.ArgumentParser):
 def parser_for(model: type[BaseSettings], prog: str) -> argparse.ArgumentParser:
     """Returns an argparse parser with one flag per settings field (defaults None: unset)."""
     doc = (model.__doc__ or "").strip().splitlines()
-    p = _Parser(prog=prog, description=doc[0] if doc else None,
+    p = _Parser(allow_abbrev=False, prog=prog, description=doc[0] if doc else None,
                                 epilog="Every flag also reads DMPC_<FLAG> from the environment.")
     for name, field in model.model_fields.items():
         default = "required" if field.is_required() else f"default {field.get_default(call_default_factory=True)!r}"

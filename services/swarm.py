@@ -336,7 +336,7 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
 def parser() -> argparse.ArgumentParser:
     from services.cli import _Parser, add_progress_arguments, add_simulation_arguments
 
-    p = _Parser(prog="dmpc swarm", description="Run one scenario on a local multi-process swarm (loopback).")
+    p = _Parser(allow_abbrev=False, prog="dmpc swarm", description="Run one scenario on a local multi-process swarm (loopback).")
     add_simulation_arguments(p)
     p.add_argument("--timing", default="sync", choices=["sync", "realtime"],
                    help="sync: barrier per iteration (same trajectory as dmpc simulate); realtime: a tick every dt")

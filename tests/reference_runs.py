@@ -69,7 +69,7 @@ def run_case(name: str, engine: str) -> dict[str, np.ndarray]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--write", type=Path, required=True, help="npz file to write the simulate runs to")
     args = ap.parse_args()
     arrays = {}

@@ -24,6 +24,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import textwrap
 import tomllib
 from pathlib import Path
 
@@ -449,6 +450,20 @@ def test_alert_rules_pass_promtool_and_their_unit_tests():
     assert {"DmpcAgentDown", "DmpcInfoReceivedLow", "DmpcIterationOverBudget"} <= names
 
 
+def test_only_services_that_always_run_are_static_scrape_targets(models):
+    """A static target whose container ends (the one-shot simulator) or never starts (a profile left off: the Pi
+    fleet has no `local` profile) is down for good, and DmpcTargetDown fires after every clean run: those are found
+    by DNS, which drops them with their container. The alert unit tests hold the rule to both sides."""
+    services = models[COMPOSE]["services"]
+    always = {name for name, s in services.items() if not s.get("profiles") and s.get("restart") != "no"}
+    jobs = yaml.safe_load(PROMETHEUS.read_text())["scrape_configs"]
+    static = {t.rsplit(":", 1)[0] for j in jobs for c in j.get("static_configs", []) for t in c["targets"]}
+    assert static - {"127.0.0.1"} <= always, f"static targets that do not always run: {static - always}"
+    found = {n for j in jobs for c in j.get("dns_sd_configs", []) for n in c["names"]}
+    aliases = {a for s in services.values() for net in (s.get("networks") or {}).values() for a in (net or {}).get("aliases", [])}
+    assert {"simulator", "codec-trainer", "agents"} <= found and found <= set(services) | aliases
+
+
 def test_alert_unit_tests_can_fail(tmp_path):
     # Guards the check above: an alert rule that never fires must fail its unit test.
     promtool = _need("promtool", "apt-get install prometheus")
@@ -587,7 +602,11 @@ def test_dashboard_is_consistent(models):
     mounts = {Path(v["source"]).resolve(): v["target"] for v in models[COMPOSE]["services"]["grafana"]["volumes"]
               if v["type"] == "bind"}
     assert mounts[(GRAFANA / "dashboards").resolve()] == provider["options"]["path"]
-    assert mounts[(GRAFANA / "provisioning").resolve()] == "/etc/grafana/provisioning"
+    # Each provisioning folder we fill is mounted by itself: a mount of all of /etc/grafana/provisioning would hide
+    # the image's own plugins/, alerting/, notifiers/ and access-control/ (an error line each at every start).
+    ours = {d.resolve(): f"/etc/grafana/provisioning/{d.name}" for d in (GRAFANA / "provisioning").iterdir() if d.is_dir()}
+    assert {k: v for k, v in mounts.items() if v.startswith("/etc/grafana/provisioning")} == ours
+    assert set(ours.values()) == {"/etc/grafana/provisioning/datasources", "/etc/grafana/provisioning/dashboards"}
 
 
 def test_dashboard_queries_parse_with_promtool(tmp_path):
@@ -618,11 +637,11 @@ def test_router_configs_are_valid_and_each_service_connects_with_its_own_credent
     secured = zenoh.Config.from_file(str(tmp_path / "secrets" / "router.json5"))
     assert json.loads(secured.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
     services = models[COMPOSE]["services"]
-    for config in (plain, secured):  # zenohd's REST plugin answers the router's health check either way
-        rest = str(json.loads(config.get_json("plugins/rest"))["http_port"]).rsplit(":", 1)[-1]
-        assert f"http://127.0.0.1:{rest}/" in " ".join(services["router"]["healthcheck"]["test"])
+    for config in (plain, secured):  # no side door: zenohd's REST plugin would publish past the access control
+        assert json.loads(config.get_json("plugins")) in (None, {}), "a router config loads a plugin"
+    assert "8000" not in " ".join(services["router"]["healthcheck"]["test"])
     names = {s["source"] for s in services["router"]["secrets"]}
-    assert {"router.json5", "users.txt"} <= names
+    assert names == {"router.json5", "users.txt"}
     for name, service in services.items():
         if _command(service)[:1] != ["dmpc"]:
             continue
@@ -638,6 +657,83 @@ def test_router_configs_are_valid_and_each_service_connects_with_its_own_credent
         if _command(service)[:1] == ["dmpc"]:
             assert service["environment"]["DMPC_CONNECT"] == "tcp/router:7447" and not service.get("secrets"), name
     assert models["insecure"]["services"]["router"]["ports"][0]["host_ip"] == "127.0.0.1"
+
+
+SECRETS_IN_CONTAINER = "/run/secrets/"
+
+
+def _secret_paths_read(name: str, service: dict, router_config: dict) -> set[str]:
+    """Returns the files under /run/secrets that a service's process reads: the paths named by its environment, its
+    command and entrypoint, and, for the router, the user dictionary its config names (relative to working_dir)."""
+    words = [*(service.get("entrypoint") or []), *(service.get("command") or []),
+             *[str(v) for v in (service.get("environment") or {}).values()]]
+    paths = {w for w in words if w.startswith(SECRETS_IN_CONTAINER)}
+    if name == "router":
+        users = router_config["transport"]["auth"]["usrpwd"]["dictionary_file"]
+        paths.add(str(Path(service["working_dir"]) / users))
+    return paths
+
+
+@pytest.mark.parametrize("model", [COMPOSE, "offline", "mixed"], ids=["compose", "offline", "offline+arm64"])
+def test_each_container_holds_only_the_credentials_its_process_reads(models, model, tmp_path):
+    from services.secure import init
+
+    init("lab", 4, tmp_path / "secrets", ["tls/router:7447"], days=1, models=None)
+    router_config = json.loads("".join(line for line in (tmp_path / "secrets" / "router.json5").read_text().splitlines()
+                                       if not line.startswith("//")))
+    checked = 0
+    for name, service in models[model]["services"].items():
+        mounted = {SECRETS_IN_CONTAINER + (s.get("target") or s["source"]).removeprefix(SECRETS_IN_CONTAINER)
+                   for s in service.get("secrets") or []}
+        assert mounted == _secret_paths_read(name, service, router_config), name
+        checked += bool(mounted)
+    assert checked >= 8  # the router, the codec server, the trainer, metrics, 4 agents, the simulator
+
+
+def test_the_credentials_check_sees_an_extra_secret(models, tmp_path):
+    service = json.loads(json.dumps(models[COMPOSE]["services"]["metrics"]))
+    service["secrets"].append({"source": "zenoh-agent-0", "target": "agent-0.json5"})
+    mounted = {SECRETS_IN_CONTAINER + s["target"] for s in service["secrets"]}
+    assert mounted != _secret_paths_read("metrics", service, {})
+
+
+def test_the_router_health_check_answers_a_real_listener_only():
+    """compose.yaml's router health check (no credentials, no plugin) run against the kernel's socket table, in a
+    network namespace of its own: unhealthy before the router listens on 7447, healthy with an IPv4 or an IPv6
+    listener, unhealthy again when port 7447 is held only by a connection."""
+    import yaml as _yaml
+
+    unshare = shutil.which("unshare")
+    if unshare is None or os.geteuid() != 0:
+        pytest.skip("needs root and unshare (util-linux) for a network namespace")
+    (kind, check) = _yaml.safe_load(COMPOSE.read_text())["services"]["router"]["healthcheck"]["test"]
+    assert kind == "CMD-SHELL"
+    script = textwrap.dedent("""
+        import socket, subprocess, sys
+        check = sys.argv[1]
+        def healthy():
+            return subprocess.call(["sh", "-c", check]) == 0
+        out = [healthy()]
+        for family, host in ((socket.AF_INET, "0.0.0.0"), (socket.AF_INET6, "::")):
+            s = socket.socket(family)
+            s.bind((host, 7447))
+            s.listen()
+            out.append(healthy())
+            s.close()
+        other = socket.socket()
+        other.bind(("127.0.0.1", 7448))
+        other.listen()
+        subprocess.call(["ip", "link", "set", "lo", "up"])
+        client = socket.socket()
+        client.bind(("127.0.0.1", 7447))  # port 7447 in use, but by a connection, not a listener
+        client.connect(("127.0.0.1", 7448))
+        out.append(healthy())
+        print(out)
+    """)
+    proc = subprocess.run([unshare, "--net", sys.executable, "-c", script, check], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[False, True, True, False]"
 
 
 # --- Dockerfile -------------------------------------------------------------------------------

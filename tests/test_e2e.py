@@ -27,6 +27,8 @@ def test_compose_swarm_end_to_end():
     assert result["arm64"]["agent_3_plans_sent"] > 0
     assert result["images"]["dmpc-agent:local"] <= 450e6
     assert result["down_clean"]
+    assert result["error_lines"] == 0 and result["alerts_firing_at_end"] == [] and result["alerts_fired_during_run"] == []
+    assert result["side_door"]["received"] == 0 and result["side_door"]["control_received"] >= 1
 
 
 # check_record: the e2e's reading of a run record (pure; runs in `make test`).
@@ -60,3 +62,33 @@ def test_check_record_refuses_lost_statistics_but_counts_a_skipped_step():
     del lines[10]
     with pytest.raises(E2EError, match="step lines"):
         check_record(lines, 4)
+
+
+# The log check: a line at ERROR level or above, in each format that runs in the containers (pure).
+
+@pytest.mark.parametrize("line", [
+    "2026-12-18 14:40:01,123 agent ERROR codec bundle refused",  # our services (logging's format)
+    "2026-12-18T14:40:01.123456Z ERROR ThreadId(03) zenoh_transport::unicast: link closed",  # Zenoh's Rust log
+    'ts=2026-12-18T14:40:01.123Z caller=manager.go:1 level=error component="discovery" msg="DNS lookup failed"',
+    'time=2026-12-18T14:40:01.123Z level=ERROR source=manager.go:1 msg="scrape failed"',  # Prometheus 3
+    'logger=provisioning.plugins t=2026-12-18T14:40:01Z level=error msg="Failed to read plugin provisioning files"',
+    't=2026-12-18T14:40:01+0000 lvl=eror msg="Failed to read plugin provisioning files" logger=provisioning',
+    "Traceback (most recent call last):",
+    "2026-12-18 14:40:01,123 simulator CRITICAL out of memory",
+])
+def test_an_error_line_of_every_format_is_seen(line):
+    from tools.e2e import ERROR_LINE
+
+    assert ERROR_LINE.search(line)
+
+
+@pytest.mark.parametrize("line", [
+    "2026-12-18 14:40:01,123 agent INFO run r1: realtime, 120 steps, p_bar=3, policy sender-exact",
+    "2026-12-18 14:40:01,123 agent WARNING insecure Zenoh session (no --zenoh-config: plain TCP)",
+    'ts=2026-12-18T14:40:01.123Z caller=main.go:1 level=info msg="Server is ready to receive web requests."',
+    "2026-12-18 14:40:01,123 metrics INFO errors: 0 invalid plans dropped",
+])
+def test_a_line_below_error_level_is_not_counted(line):
+    from tools.e2e import ERROR_LINE
+
+    assert not ERROR_LINE.search(line)

@@ -90,3 +90,28 @@ def test_the_command_reports_a_bad_file_in_one_line(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "none.toml" in proc.stderr
+
+
+@pytest.mark.parametrize("api, refused", [("1.40", True), ("1.24", True), ("1.41", False), ("1.45", False), ("1.100", False)])
+def test_an_engine_older_than_the_minimum_is_refused_before_anything_starts(api, refused):
+    from services.fleet import FleetError, check_engine
+
+    if refused:
+        with pytest.raises(FleetError, match=r"API 1\.41 \(Docker Engine 20\.10\) or later"):
+            check_engine("ssh://pi@robot0", api)
+    else:
+        check_engine("ssh://pi@robot0", api)
+
+
+def test_fleet_and_engine_script_and_readme_name_one_minimum():
+    import re
+    from pathlib import Path
+
+    from services.fleet import MIN_ENGINE_API
+
+    root = Path(__file__).resolve().parents[1]
+    script = (root / "deploy" / "offline" / "engine.sh").read_text()
+    assert re.search(r"^MIN_ENGINE_API=(\S+)$", script, re.M).group(1) == MIN_ENGINE_API
+    compose = re.search(r"^MIN_COMPOSE=(\S+)$", script, re.M).group(1)
+    readme = (root / "README.md").read_text()
+    assert f"API {MIN_ENGINE_API}" in readme and f"Compose {compose}" in readme

@@ -124,3 +124,31 @@ def test_a_command_module_opens_with_its_command(module):
 def test_the_layering_test_sees_real_imports():
     assert "dmpc.problem" in GRAPH["dmpc.agent"] and "services.node" in GRAPH["services.agent.main"]
     assert "tools.reproduce.main" in GRAPH["tools.reproduce.report"]
+
+
+def _machine_paths() -> list[str]:
+    """Returns absolute paths of the machine a committed file must not name: this checkout, the home folder, the
+    workplace's folder and pytest's and tempfile's scratch folders (they mean nothing on another machine)."""
+    home = str(Path.home())
+    return sorted({str(ROOT) + "/", str(ROOT.parent) + "/", "/work/", "/tmp/pytest-of-", "/tmp/tmp"}
+                  | ({home + "/"} if home not in ("/", "") else set()))
+
+
+def test_no_committed_text_file_names_a_path_of_the_machine():
+    import subprocess
+
+    tracked = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+    patterns = [p.encode() for p in _machine_paths()]
+    offenders = []
+    for name in filter(None, tracked.split(b"\0")):
+        path = ROOT / name.decode()
+        if path == Path(__file__) or not path.is_file():
+            continue
+        data = path.read_bytes()
+        if b"\0" in data[:8192]:  # binary (ONNX, PNG, npz)
+            continue
+        for lineno, line in enumerate(data.splitlines(), 1):
+            hit = next((p for p in patterns if p in line), None)
+            if hit:
+                offenders.append(f"{name.decode()}:{lineno}: {hit.decode()}")
+    assert not offenders, f"committed files naming this machine's paths: {offenders[:10]}"

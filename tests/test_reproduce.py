@@ -264,20 +264,26 @@ def test_insert_section_replaces_an_earlier_one(tmp_path):
 def test_a_killed_reproduce_writes_its_session_and_exits_as_killed(tmp_path):
     """SIGTERM (how a long background run is stopped) ends `dmpc reproduce` as Ctrl-C does: the session's line is
     written to sessions.jsonl, with the exit status of a SIGTERM (a real subprocess, one worker; the batch it was
-    in is lost, the finished ones are on disk: resuming: test_a_rerun_continues_where_the_last_one_stopped)."""
+    in is lost, the finished ones are on disk: resuming: test_a_rerun_continues_where_the_last_one_stopped).
+
+    No race against the clock: the signal goes as soon as the handler is in place (the "to go" line is printed
+    after it, inside the part that writes the session line), and 200 scenarios (a cell's most) take minutes, so
+    whenever it lands the run is unfinished; how many batches were done by then does not matter, only that the
+    session line and the records agree. (With a sleep before the signal, a loaded machine once let 3 scenarios
+    finish first, and a signal before the `try` of run_jobs lost the session line.)"""
     import signal
     import subprocess
     import sys
-    import time
 
     argv = [sys.executable, "-m", "services.cli", "reproduce", "table-h20", "--codecs", "none", "--agents", "2",
-            "--scenarios", "3", "--workers", "1", "--out", str(tmp_path)]
+            "--scenarios", "200", "--workers", "1", "--out", str(tmp_path)]
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
-    line = proc.stderr.readline()  # "table-h20: 3 runs, 0 already done, 3 to go (1 workers)": in run_jobs now
-    assert "3 to go" in line, line
-    time.sleep(0.5)
+    line = proc.stderr.readline()  # "table-h20: 200 runs, 0 already done, 200 to go (1 workers)": in run_jobs now
+    assert "200 to go" in line, line
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM
     proc.stderr.close()
     sessions = reproduce.read_records(tmp_path / "table-h20" / "sessions.jsonl")
-    assert len(sessions) == 1 and sessions[0]["runs"] == 0 and sessions[0]["runs_total"] == 3
+    assert len(sessions) == 1 and sessions[0]["runs_total"] == 200
+    records = reproduce.read_records(tmp_path / "table-h20" / "runs.jsonl")
+    assert sessions[0]["runs"] < 200 and len(records) >= sessions[0]["runs"]

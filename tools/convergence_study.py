@@ -32,7 +32,7 @@ def _run(job: tuple[str, int, int, int, float, float]) -> tuple[str, int, int, f
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, nargs="+", default=[2, 3, 4])
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--horizon", type=int, default=20)

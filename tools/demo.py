@@ -28,7 +28,7 @@ def default_codec() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--in-process", action="store_true", help="run `dmpc simulate` instead of the swarm")
     ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--duration-s", default="60", help="simulated seconds of the run")

@@ -2,6 +2,8 @@
 
     make e2e                                  # = python -m tools.e2e (root; installs and starts Docker if need be)
     python -m tools.e2e --skip-arm64       # without the emulated Raspberry Pi agent
+    DOCKER_HOST=unix:///var/run/docker-20.10.sock python -m tools.e2e --skip-build --skip-arm64 --skip-fleet
+                                           # another engine (deploy/offline/try-engine.sh)
 
 1. `deploy/images.sh`: the runtime image for amd64 and arm64 (Debian-package bases when no registry
    answers) and the offline Prometheus; their sizes.
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -47,6 +50,7 @@ from services.environment import configure_core
 REPO = Path(__file__).resolve().parent.parent
 PROJECT = "dmpc-e2e"
 AGENTS = 4
+AFTER_RUN_S = 90.0  # how long after a clean run the alerts are read: every `for:` and rate window has passed
 HEALTHCHECKED = ["router", "codec-server", "metrics", "codec-trainer", "agent-0", "agent-1", "agent-2", "agent-3",
                  "simulator", "prometheus"]
 
@@ -101,9 +105,13 @@ def prometheus_query(url: str, expr: str) -> list[dict]:
         return json.load(r)["data"]["result"]
 
 
-def run_to_end(compose: Compose, healthy: set[str], timeout_s: float) -> None:
-    """Returns when the simulator container exited 0, collecting every service seen healthy on the way."""
+def run_to_end(compose: Compose, healthy: set[str], timeout_s: float, prometheus: str | None = None,
+               fired: set[str] | None = None) -> None:
+    """Returns when the simulator container exited 0, collecting every service seen healthy on the way (and, with
+    `prometheus`, the name of every alert seen firing into `fired`)."""
     def simulator_done():
+        if prometheus is not None and fired is not None:
+            fired.update(firing_alerts(prometheus))
         states = compose.containers()
         for c in states:
             if c.get("Health") == "healthy":
@@ -118,6 +126,39 @@ def run_to_end(compose: Compose, healthy: set[str], timeout_s: float) -> None:
         return False
 
     wait("the simulator to finish its run", simulator_done, timeout_s)
+
+
+def firing_alerts(prometheus: str) -> list[str]:
+    """Returns the names of the alerts firing in Prometheus now (none when it does not answer yet)."""
+    try:
+        with urllib.request.urlopen(f"{prometheus}/api/v1/alerts", timeout=10) as r:
+            alerts = json.load(r)["data"]["alerts"]
+    except OSError:
+        return []
+    return sorted({a["labels"]["alertname"] for a in alerts if a["state"] == "firing"})
+
+
+# A line at ERROR level or above, in the formats of what runs in the containers: our services and the Python
+# router (`<time> <name> ERROR ...`), Zenoh's Rust log (`<time> ERROR <thread> ...`), Prometheus (logfmt
+# `level=error`, Prometheus 3's `level=ERROR`), Grafana (`level=error`, older `lvl=eror`), a Python traceback.
+ERROR_LINE = re.compile(r"\b(ERROR|CRITICAL|FATAL)\b|\blevel=(error|fatal|crit)|\blvl=(eror|crit)|^Traceback \(most recent",
+                        re.IGNORECASE)
+# Lines at ERROR level that a clean run logs and we cannot avoid: (service, pattern, reason). Empty today; an entry
+# needs its reason, and `make e2e` prints every line it allowed.
+ALLOWED_ERROR_LINES: list[tuple[str, str, str]] = []
+
+
+def error_lines(compose: Compose, services: list[str]) -> tuple[list[str], list[str]]:
+    """Returns ([service: line] at ERROR level or above that no allow-list entry covers, [those it covers]) of every
+    container's log so far."""
+    bad, allowed = [], []
+    for service in services:
+        for line in compose("logs", "--no-color", "--no-log-prefix", service, check=False).splitlines():
+            if not ERROR_LINE.search(line):
+                continue
+            rule = next((r for r in ALLOWED_ERROR_LINES if r[0] == service and re.search(r[1], line)), None)
+            (allowed if rule else bad).append(f"{service}: {line.strip()[:300]}")
+    return bad, allowed
 
 
 def read_records(compose: Compose) -> dict[str, list[dict]]:
@@ -164,9 +205,11 @@ def check_record(lines: list[dict], agents: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.e2e", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m tools.e2e", description=__doc__.splitlines()[0])
     p.add_argument("--skip-build", action="store_true", help="use the images already built")
     p.add_argument("--skip-arm64", action="store_true", help="no emulated arm64 agent (amd64 images only)")
+    p.add_argument("--skip-fleet", action="store_true",
+                   help="no `dmpc fleet` phase (it deploys to this machine's default engine, unix:///var/run/docker.sock)")
     p.add_argument("--duration-s", type=float, default=30.0, help="simulated time of the realtime run")
     p.add_argument("--codec", default="shred")
     args = p.parse_args(argv)
@@ -204,7 +247,11 @@ def main(argv: list[str] | None = None) -> int:
         log(f"docker compose up: {AGENTS} agents, {args.codec}, realtime, {args.duration_s:.0f} s")
         compose("up", "-d", timeout=900)
         healthy: set[str] = set()
-        run_to_end(compose, healthy, timeout_s=300 + args.duration_s * 3)
+        port = compose("port", "prometheus", "9090").strip().rsplit(":", 1)[-1]
+        prometheus = f"http://127.0.0.1:{port}"
+        fired_during_run: set[str] = set()
+        run_to_end(compose, healthy, timeout_s=300 + args.duration_s * 3, prometheus=prometheus, fired=fired_during_run)
+        run_ended = time.monotonic()
         missing = sorted(set(HEALTHCHECKED) - healthy)
         if missing:
             raise E2EError(f"never seen healthy: {missing}")
@@ -228,9 +275,6 @@ def main(argv: list[str] | None = None) -> int:
         result["router_refuses"] = router_refuses(compose, secrets_dir)
         log(f"the compose router refused: {', '.join(result['router_refuses'])}")
 
-        port = compose("port", "prometheus", "9090").strip().rsplit(":", 1)[-1]
-        prometheus = f"http://127.0.0.1:{port}"
-
         def all_agents_scraped():
             series = prometheus_query(prometheus, 'dmpc_info_received_ratio{swarm="e2e"}')
             return series if len({s["metric"]["agent"] for s in series}) == AGENTS else None
@@ -247,6 +291,26 @@ def main(argv: list[str] | None = None) -> int:
                           check(prometheus, dashboard, {"swarm": "e2e"})), 60, every_s=5)
         result.update(panels_with_data=panels["panels_with_data"], panels=panels["panels"], queries=panels["queries"])
         log(f"dashboard: {panels['panels_with_data']}/{panels['panels']} panels with data ({panels['queries']} queries)")
+        result["side_door"] = side_door_phase(compose, secrets_dir)
+        log(f"side door: PUT to {len(result['side_door']['ports'])} HTTP ports, {result['side_door']['received']} "
+            "samples on the swarm's keys")
+
+        # After a clean run no alert may fire: wait out the longest `for:` plus a rule window and a DNS refresh
+        # (DmpcIterationOverBudget: 1m over a 1m rate; the finished simulator leaves DNS within 15 s).
+        time.sleep(max(0.0, AFTER_RUN_S - (time.monotonic() - run_ended)))
+        result["alerts_fired_during_run"] = sorted(fired_during_run)
+        result["alerts_firing_at_end"] = firing_alerts(prometheus)
+        services = sorted({c["Service"] for c in compose.containers()})
+        bad, allowed = error_lines(compose, services)
+        result["error_lines"], result["error_lines_allowed"] = len(bad), len(allowed)
+        for line in allowed:
+            log(f"allowed error line: {line}")
+        if bad:
+            raise E2EError(f"{len(bad)} lines at ERROR level or above in a clean run, e.g. {bad[:8]}")
+        if result["alerts_firing_at_end"] or fired_during_run:
+            raise E2EError(f"alerts fired in a clean run: during it {sorted(fired_during_run)}, "
+                           f"{AFTER_RUN_S:.0f} s after its end {result['alerts_firing_at_end']}")
+        log(f"clean run: no alert fired, no line at ERROR level in {len(services)} containers' logs")
 
         log("stopping agent-2: DmpcAgentDown must fire")
         stopped = time.monotonic()
@@ -266,7 +330,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_arm64:
             result["arm64"] = arm64_phase(env)
         compose("down", "-v", "--remove-orphans")
-        result["fleet"] = fleet_phase(secrets_dir)
+        if not args.skip_fleet:
+            result["fleet"] = fleet_phase(secrets_dir)
         label = f"label=com.docker.compose.project={PROJECT}"
         leftovers = [ident for listing in (["ps", "-aq"], ["volume", "ls", "-q"], ["network", "ls", "-q"])
                      for ident in subprocess.run(["docker", *listing, "--filter", label], capture_output=True,
@@ -322,6 +387,97 @@ def trainer_phase(compose: Compose, prometheus: str, codec: str) -> dict:
             "sequences": int(value["dmpc_trainer_sequences_recorded_total"]),
             "validation_loss": value["dmpc_trainer_validation_loss"],
             "training_seconds": round(value["dmpc_trainer_training_seconds_sum"], 1)}
+
+
+SIDE_DOOR_KEYS = ("state", "run", "plan/0", "input/0", "stats/0", "codec-version/shred")
+
+
+def _listening(container: str) -> list[tuple[str, int]]:
+    """Returns (address, port) of every TCP socket listening inside a container (its kernel socket table)."""
+    out = subprocess.run(["docker", "exec", container, "cat", "/proc/net/tcp", "/proc/net/tcp6"], capture_output=True,
+                         text=True, timeout=30).stdout
+    found = set()
+    for line in out.splitlines()[1:]:
+        fields = line.split()
+        if len(fields) > 3 and fields[3] == "0A" and ":" in fields[1]:
+            address, port = fields[1].rsplit(":", 1)
+            loopback = address in ("0100007F", "00000000000000000000000001000000")
+            found.add(("127.0.0.1" if loopback else "0.0.0.0", int(port, 16)))
+    return sorted(found)
+
+
+def _put(url: str) -> str:
+    """Returns what an HTTP PUT of a probe to `url` got: the status, or why there was no answer."""
+    request = urllib.request.Request(url, data=b"dmpc-e2e-side-door-probe", method="PUT",
+                                     headers={"Content-Type": "application/octet-stream"})
+    try:
+        with urllib.request.urlopen(request, timeout=5) as reply:
+            return f"HTTP {reply.status}"
+    except urllib.error.HTTPError as err:
+        return f"HTTP {err.code}"
+    except (OSError, ValueError) as err:
+        return f"no HTTP answer ({type(err).__name__})"
+
+
+def side_door_phase(compose: Compose, secrets_dir: Path) -> dict:
+    """Returns the PUTs sent to every TCP port open in the swarm's containers and on the host, and how many samples a
+    subscriber to all of the swarm's keys got from them (none: only a client identity that the policy allows may
+    publish, and no HTTP endpoint is a way around it). A put of an identity that may publish is the control."""
+    import zenoh
+
+    from schemas import keys
+    from services.settings import load_zenoh_config
+
+    router_port = compose("port", "router", "7447").strip().rsplit(":", 1)[-1]
+
+    def session(identity: str):
+        conf = load_zenoh_config(secrets_dir / "clients" / f"{identity}.json5")
+        conf.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{router_port}"]))
+        return zenoh.open(conf)
+
+    probes, controls = [], []
+    targets = []
+    for c in compose.containers():
+        if c.get("State") != "running":
+            continue
+        ip = subprocess.run(["docker", "inspect", "-f", "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}",
+                             c["Name"]], capture_output=True, text=True).stdout.split()[0]
+        for address, port in _listening(c["Name"]):
+            targets.append((c["Service"], c["Name"], "inside" if address == "127.0.0.1" else ip, port))
+    for published in ("prometheus 9090", "router 7447"):
+        host_port = compose("port", *published.split(), check=False).strip().rsplit(":", 1)[-1]
+        if host_port:
+            targets.append(("host", "", "127.0.0.1", int(host_port)))
+    with session("codec-trainer") as watcher, session("simulator") as control:
+        def seen(sample):  # the swarm is idle, but only the probe's and the control's payloads count
+            payload = sample.payload.to_bytes()
+            if payload.startswith(b"dmpc-e2e-side-door"):
+                probes.append(str(sample.key_expr))
+            elif payload == b"dmpc-e2e-control":
+                controls.append(str(sample.key_expr))
+
+        subscriber = watcher.declare_subscriber(f"{keys.swarm_prefix('e2e')}/**", seen)
+        ports = []
+        for service, container, where, port in targets:
+            answers = set()
+            for key in SIDE_DOOR_KEYS:
+                path = f"/{keys.swarm_prefix('e2e')}/{key}"
+                if where == "inside":  # a loopback-only listener: the PUT comes from inside that container
+                    code = ("import sys, urllib.request as u\ntry:\n print(u.urlopen(u.Request(sys.argv[1], b'dmpc-e2e-side-"
+                            "door-probe', method='PUT'), timeout=5).status)\nexcept Exception as e:\n print(type(e).__name__)")
+                    proc = subprocess.run(["docker", "exec", container, "python3", "-c", code,
+                                           f"http://127.0.0.1:{port}{path}"], capture_output=True, text=True, timeout=60)
+                    answers.add(proc.stdout.strip() or f"no client in the image ({proc.returncode})")
+                else:
+                    answers.add(_put(f"http://{where}:{port}{path}"))
+            ports.append({"service": service, "port": port, "from": "inside" if where == "inside" else "host",
+                          "answers": sorted(answers)})
+        control.put(keys.stats_key("e2e", "simulator"), b"dmpc-e2e-control")
+        wait("the control put on the swarm's keys", lambda: controls, 20, every_s=0.2)
+        subscriber.undeclare()
+    if probes:
+        raise E2EError(f"a PUT over HTTP reached the swarm's keys: {sorted(set(probes))}")
+    return {"ports": ports, "received": len(probes), "control_received": len(controls)}
 
 
 def router_refuses(compose: Compose, secrets_dir: Path) -> list[str]:

@@ -114,7 +114,7 @@ def anchored_v1(root: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.live_codec_study", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m tools.live_codec_study", description=__doc__.split("\n\n")[0])
     p.add_argument("--agents", type=int, default=4, help="formation size N (the shipped codecs saw N = 2)")
     p.add_argument("--plant", default="dynamic", choices=["kinematic", "dynamic"], help="plant of the family")
     p.add_argument("--record-seeds", type=int, nargs="+", default=[0, 1, 2, 3], help="scenarios recorded in the swarm")

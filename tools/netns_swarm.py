@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import os
 import re
@@ -246,7 +247,7 @@ class NetnsSwarm(Swarm):
 
 def _inside(argv: list[str]) -> int:
     """The launcher's part inside the server namespace: runs one swarm, prints its summary line."""
-    p = argparse.ArgumentParser(prog="python -m tools.netns_swarm _inside")
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m tools.netns_swarm _inside")
     p.add_argument("--options", required=True, help="SwarmOptions as JSON")
     p.add_argument("--agent-namespaces", required=True, help="comma-separated, agent 0 first")
     p.add_argument("--server-ip", required=True)
@@ -292,9 +293,12 @@ def bundle_note(codec: str, folder: str | None, label: str) -> str:
     """Returns a note naming the codec bundle a run used and when it was written (bundles get retrained)."""
     from dmpc.onnx_codec import default_models_dir
 
-    manifest = Path(folder or default_models_dir()) / codec / "manifest.json"
-    written = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(manifest.stat().st_mtime)) if manifest.exists() else "?"
-    return f"{codec}: {label} bundle {manifest.parent} (manifest written {written})."
+    manifest = Path(folder or default_models_dir()).resolve() / codec / "manifest.json"
+    # The manifest's digest names the bundle on any machine (a file's time is its checkout's); the folder is given
+    # relative to the repository, so that no committed note holds a path of the machine it was made on.
+    digest = hashlib.sha256(manifest.read_bytes()).hexdigest()[:12] if manifest.exists() else "?"
+    where = manifest.parent.relative_to(REPO) if manifest.parent.is_relative_to(REPO) else manifest.parent.name
+    return f"{codec}: {label} bundle {where} (manifest sha256 {digest})."
 
 
 def run_one(net: Topology, options: SwarmOptions, nice: int = 0) -> dict:
@@ -492,7 +496,7 @@ def cli(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["_inside"]:
         return _inside(argv[1:])
-    p = argparse.ArgumentParser(prog="python -m tools.netns_swarm", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m tools.netns_swarm", description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=4)
     p.add_argument("--iterations", type=int, default=27, help="p_bar, iterations per time step")
     p.add_argument("--horizon", type=int, default=20)

@@ -132,7 +132,7 @@ def plans_sent(record: Path, agent: int) -> tuple[int, int]:
 def main(argv: list[str] | None = None) -> int:
     configure_core()
     version = re.search(r'^version = "(.*)"', (REPO / "pyproject.toml").read_text(), re.M).group(1)
-    p = argparse.ArgumentParser(prog="python -m tools.pi_image_test", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m tools.pi_image_test", description=__doc__.splitlines()[0])
     p.add_argument("--image", type=Path, default=REPO / "build" / f"dmpc-pi-{version}-arm64.img")
     p.add_argument("--work", type=Path, default=REPO / "build" / "pi-image-test")
     p.add_argument("--duration-s", type=float, default=2.5, help="simulated time of the run (2.5 s: 10 steps)")

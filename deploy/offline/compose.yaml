@@ -6,9 +6,8 @@
 #   docker compose -f compose.yaml -f deploy/offline/compose.yaml up
 #
 # - router: our image running `dmpc router` (a Zenoh router in a Python process) from the same
-#   router.json5 of `dmpc secure init` (deploy/insecure.yaml: deploy/zenoh/router.json5). zenohd's REST
-#   plugin does not exist there, so its health check is a Zenoh client session with the `monitor`
-#   identity (`dmpc health zenoh`).
+#   router.json5 of `dmpc secure init` (deploy/insecure.yaml: deploy/zenoh/router.json5), with compose.yaml's
+#   health check (the listening port, from the kernel's socket table).
 # - prometheus: Debian's prometheus package (2.42; the official image is 3.5), same config and paths.
 # - grafana: no Grafana image or package can be had offline. The service is replaced by one that says
 #   so and then checks every query of the dashboard against Prometheus every 30 s, logging which
@@ -19,8 +18,6 @@ services:
     init: false  # the image's tini is PID 1
     # compose.yaml's command (-c FILE, as zenohd takes it) goes to `dmpc router`, which takes -c too.
     entrypoint: ["/usr/bin/tini", "--", "dmpc", "router"]
-    healthcheck:  # DMPC_CONNECT and DMPC_ZENOH_CONFIG (the monitor identity) from compose.yaml's router
-      test: ["CMD", "dmpc", "health", "zenoh"]
 
   prometheus:
     image: ${DMPC_PROMETHEUS_IMAGE:-dmpc-prometheus:local}

@@ -3,6 +3,7 @@
 #
 #   deploy/offline/engine.sh              # idempotent; `make images` and `make e2e` call it first
 #   deploy/offline/engine.sh --emulation  # debootstrap and arm64 emulation only (`make pi-image`)
+#   deploy/offline/engine.sh --check      # only: are the running engine and compose new enough (exit 1 with why)
 #
 # - a Docker engine with the compose v2 plugin and buildx: used as found, else Debian packages
 #   (docker.io 26, docker-compose 2.26, docker-buildx 0.13 from trixie, pinned so that nothing else
@@ -100,15 +101,44 @@ daemon() {
     exit 1
 }
 
+# The oldest engine and compose that run compose.yaml and its overrides (README, "Engines"; services/fleet.py holds
+# the same engine minimum for `dmpc fleet`): Engine 20.10 (API 1.41) was tried here with our files; the offline and
+# insecure overrides use the merge tags !reset and !override, which Compose reads from 2.24.4 on.
+MIN_ENGINE_API=1.41
+MIN_COMPOSE=2.24.4
+
+version_ge() {  # version_ge A B: A >= B, dotted numbers
+    [[ "$(printf '%s\n%s\n' "$2" "$1" | sort -V | head -n1)" == "$2" ]]
+}
+
+check_versions() {
+    local api compose
+    api=$(docker version --format '{{.Server.APIVersion}}' 2>/dev/null || true)
+    compose=$(docker compose version --short 2>/dev/null | sed 's/^v//' || true)
+    if [[ -z "$api" ]] || ! version_ge "$api" "$MIN_ENGINE_API"; then
+        log "the Docker engine speaks API ${api:-?} ($(docker version --format '{{.Server.Version}}' 2>/dev/null || echo '?')); compose.yaml needs API $MIN_ENGINE_API (Engine 20.10) or later"
+        exit 1
+    fi
+    if [[ -z "$compose" ]] || ! version_ge "$compose" "$MIN_COMPOSE"; then
+        log "docker compose is ${compose:-missing}; compose.yaml and its overrides need Compose $MIN_COMPOSE or later (the compose v2 plugin)"
+        exit 1
+    fi
+}
+
+if [[ ${1:-} == --check ]]; then
+    check_versions
+    exit 0
+fi
 if [[ ${1:-} == --emulation ]]; then
     tools
     binfmt
     log "ready: $(/usr/bin/qemu-aarch64 --version | head -n1)"
     exit 0
 fi
-[[ $# -eq 0 ]] || { log "unknown argument $1 (known: --emulation)"; exit 2; }
+[[ $# -eq 0 ]] || { log "unknown argument $1 (known: --emulation, --check)"; exit 2; }
 engine_packages
 tools
 binfmt
 daemon
+check_versions
 log "ready: $(docker version --format 'engine {{.Server.Version}}'), $(docker compose version --short | sed 's/^/compose /'), $(/usr/bin/qemu-aarch64 --version | head -n1)"

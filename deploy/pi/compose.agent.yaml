@@ -50,4 +50,3 @@ services:
       timeout: 5s
       retries: 5
       start_period: 120s
-      start_interval: 2s

@@ -67,3 +67,53 @@ tests:
           - exp_labels: {severity: warning, swarm: lab, codec: shred, agent: "0"}
             exp_annotations:
               summary: "agent 0 (lab): iteration p99 99.5ms is over its budget"
+  # A clean run, the compose swarm's and the Pi fleet's: nothing fires, during the run or after it.
+  # - the one-shot simulator finishes: its container leaves Docker's DNS, so DNS discovery drops its target and
+  #   its `up` series ends (stale) instead of turning 0 for good;
+  # - a Pi fleet (no `local` profile) has no simulator or agent container at all: no such series;
+  # - the agents stay alive after the run (they wait for the next one), in time and within their budget.
+  - interval: 5s
+    input_series:
+      - series: 'up{job="dmpc-simulator", instance="172.18.0.9:9100"}'
+        values: '1 1 1 1 1 1 stale'
+      - series: 'up{job="dmpc-agent", instance="172.18.0.5:9100"}'
+        values: '1+0x40'
+      - series: 'up{job="dmpc-agent-remote", instance="192.168.1.20:9100", fleet="lab"}'
+        values: '1+0x40'
+      - series: 'up{job="dmpc-metrics", instance="metrics:9100"}'
+        values: '1+0x40'
+      - series: 'dmpc_swarm_agent_up{swarm="lab", codec="shred", agent="0"}'
+        values: '1+0x40'
+      - series: 'dmpc_info_received_ratio{swarm="lab", codec="shred", agent="0"}'
+        values: '1 0.97 0.98 0.99 1+0x36'
+      - series: 'dmpc_iteration_seconds_bucket{swarm="lab", codec="shred", agent="0", le="0.01"}'
+        values: '0+100x6 600+0x33'
+      - series: 'dmpc_iteration_seconds_bucket{swarm="lab", codec="shred", agent="0", le="+Inf"}'
+        values: '0+100x6 600+0x33'
+      - series: 'dmpc_iteration_budget_seconds{swarm="lab", codec="shred", agent="0"}'
+        values: '0.0833+0x40'
+    alert_rule_test:
+      - {alertname: DmpcTargetDown, eval_time: 20s, exp_alerts: []}
+      - {alertname: DmpcTargetDown, eval_time: 3m, exp_alerts: []}
+      - {alertname: DmpcAgentDown, eval_time: 3m, exp_alerts: []}
+      - {alertname: DmpcInfoReceivedLow, eval_time: 3m, exp_alerts: []}
+      - {alertname: DmpcIterationOverBudget, eval_time: 20s, exp_alerts: []}
+      - {alertname: DmpcIterationOverBudget, eval_time: 3m, exp_alerts: []}
+  # ... and each alert still fires for its fault in the same setting: a Pi of the fleet (file discovery) that stops
+  # answering, and a simulator that hangs in the middle of its run (its container still up, so still in DNS).
+  - interval: 5s
+    input_series:
+      - series: 'up{job="dmpc-agent-remote", instance="192.168.1.20:9100", fleet="lab"}'
+        values: '1 1 0 0 0 0 0 0 0 0 0 0'
+      - series: 'up{job="dmpc-simulator", instance="172.18.0.9:9100"}'
+        values: '1 1 0 0 0 0 0 0 0 0 0 0'
+    alert_rule_test:
+      - alertname: DmpcTargetDown
+        eval_time: 50s
+        exp_alerts:
+          - exp_labels: {severity: warning, job: dmpc-agent-remote, instance: "192.168.1.20:9100", fleet: lab}
+            exp_annotations:
+              summary: "dmpc-agent-remote target 192.168.1.20:9100 does not answer Prometheus"
+          - exp_labels: {severity: warning, job: dmpc-simulator, instance: "172.18.0.9:9100"}
+            exp_annotations:
+              summary: "dmpc-simulator target 172.18.0.9:9100 does not answer Prometheus"

@@ -33,9 +33,14 @@ scrape_configs:
     static_configs:
       - targets: ["metrics:9100"]
 
+  # The simulator is one-shot: found by DNS like the trainer, so a finished run (its container gone) or the
+  # Pi-fleet mode (no `local` profile) leaves no target behind, rather than one that is down for good.
   - job_name: dmpc-simulator
-    static_configs:
-      - targets: ["simulator:9100"]
+    dns_sd_configs:
+      - names: [simulator]
+        type: A
+        port: 9100
+        refresh_interval: 15s
 
   # The live codec trainer (compose profile `trainer`): sequences recorded, losses, versions published.
   # Found by DNS, so without the profile there is no target (and no DmpcTargetDown).

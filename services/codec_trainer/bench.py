@@ -108,7 +108,7 @@ def _titled(title: str, lines: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     """Returns the exit code after printing the Markdown rows."""
-    p = argparse.ArgumentParser(prog="bench", description="codec timings and wire sizes as Markdown rows")
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="bench", description="codec timings and wire sizes as Markdown rows")
     p.add_argument("--codecs", default=None, help="comma-separated (default: every registered codec)")
     p.add_argument("--calls", type=int, default=2000)
     args = p.parse_args(argv)

@@ -183,7 +183,7 @@ def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative:
 
 def main(argv: list[str] | None = None) -> int:
     """Returns the exit code after running the study or printing a table."""
-    p = argparse.ArgumentParser(prog="evaluate", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="evaluate", description=__doc__.splitlines()[0])
     p.add_argument("--codecs", default="none,f32,f16,dct10,pca10,shred,ae,cell-lstm,lstmp,lstm-ffl,lstm-fflh,"
                    "shred-s,ae-s,cell-lstm-s,lstmp-s,lstm-ffl-s,lstm-fflh-s")
     p.add_argument("--agents", default="2,3,4")

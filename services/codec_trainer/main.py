@@ -167,12 +167,12 @@ def _ints(text: str, flag: str) -> tuple[int, ...]:
         raise _UsageError(f"dmpc train: {flag} {text!r}: expected comma-separated integers") from None
 
 
-def train_cli(argv: list[str]) -> int:
-    """Returns the exit code of `dmpc train build|export|weights|record`."""
-    p = _Parser(prog="dmpc train", description="record data, train and export codecs")
+def train_parser() -> argparse.ArgumentParser:
+    """Returns the parser of `dmpc train build|export|weights|record`."""
+    p = _Parser(allow_abbrev=False, prog="dmpc train", description="record data, train and export codecs")
     sub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
     for action, text in (("build", "the whole pipeline"), ("export", "re-export ONNX from checkpoints")):
-        s = sub.add_parser(action, help=text)
+        s = sub.add_parser(action, allow_abbrev=False, help=text)
         s.add_argument("--out", default="models", help="folder for the bundles")
         s.add_argument("--work", default=None, help="recording, checkpoints, optuna (default build/codec_trainer[-quick])")
         s.add_argument("--quick", action="store_true", help="the CI variant: a few scenarios and epochs")
@@ -193,10 +193,11 @@ def train_cli(argv: list[str]) -> int:
                        help="models folder: each <name>-s takes the settings of <name>'s bundle there (no search)")
         s.add_argument("--signing-key", type=Path, default=None,
                        help="codec-signing.key of `dmpc secure init`: sign every exported bundle (manifest.sig)")
-    w = sub.add_parser("weights", help="write weights.npz (a live version's warm start) read back from the ONNX graphs")
+    w = sub.add_parser("weights", allow_abbrev=False,
+                       help="write weights.npz (a live version's warm start) read back from the ONNX graphs")
     w.add_argument("--models", type=Path, default=Path("models"), help="folder of codec bundles (default models)")
     w.add_argument("--codecs", default="shred,ae", help="comma-separated; only SHRED and AE can be recovered")
-    r = sub.add_parser("record", help="only record the training data (or, with --horizons, a set of longer "
+    r = sub.add_parser("record", allow_abbrev=False, help="only record the training data (or, with --horizons, a set of longer "
                        "horizons to test generalisation on: `evaluate --val-mse --plans`)")
     r.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main, help="H = 20 scenarios")
     r.add_argument("--extra", type=int, default=RecordConfig().scenarios_per_extra_horizon,
@@ -207,8 +208,13 @@ def train_cli(argv: list[str]) -> int:
     r.add_argument("--out", default="build/codec_trainer/plans.npz")
     r.add_argument("--paper-scale", action="store_true", help="the recording of `build --paper-scale` (2000 + 5 x 200 "
                    "scenarios, to build/codec_trainer-paper/plans.npz; resumable), the other flags ignored")
+    return p
+
+
+def train_cli(argv: list[str]) -> int:
+    """Returns the exit code of `dmpc train build|export|weights|record`."""
     try:
-        args = p.parse_args(argv)
+        args = train_parser().parse_args(argv)
         if args.action == "weights":
             return _weights(args.models, args.codecs.split(","))
         if args.action == "record" and args.paper_scale:
@@ -268,14 +274,19 @@ def _weights(models: Path, names: list[str]) -> int:
     return 2 if failed else 0
 
 
-def codecs_cli(argv: list[str]) -> int:
-    """Returns the exit code of `dmpc codecs [--json] [--models DIR]`: lists every codec and its state."""
-    p = _Parser(prog="dmpc codecs", description="list installed codecs")
+def codecs_parser() -> argparse.ArgumentParser:
+    """Returns the parser of `dmpc codecs`."""
+    p = _Parser(allow_abbrev=False, prog="dmpc codecs", description="list installed codecs")
     p.add_argument("--json", action="store_true")
     p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
     p.add_argument("--versions", default=None, help="folder of uploaded versions, as the codec server's --versions")
+    return p
+
+
+def codecs_cli(argv: list[str]) -> int:
+    """Returns the exit code of `dmpc codecs [--json] [--models DIR]`: lists every codec and its state."""
     try:
-        args = p.parse_args(argv)
+        args = codecs_parser().parse_args(argv)
     except _UsageError as err:
         print(str(err), file=sys.stderr)
         return 2

@@ -138,7 +138,7 @@ def load_seeds(path: Path) -> dict[int, np.ndarray]:
 
 def main(argv: list[str] | None = None) -> int:
     """Returns the exit code after recording to --out."""
-    p = argparse.ArgumentParser(prog="record", description="record codec training data")
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="record", description="record codec training data")
     p.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main)
     p.add_argument("--extra", type=int, default=RecordConfig().scenarios_per_extra_horizon)
     p.add_argument("--out", type=Path, default=Path("build/codec_trainer/plans.npz"))

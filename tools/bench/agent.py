@@ -59,7 +59,7 @@ def swarm_run(agents: int, horizon: int, iterations: int, duration_s: float, cod
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=4, help="number of robots N")
     ap.add_argument("--horizon", type=int, default=20, help="prediction horizon H")
     ap.add_argument("--iterations", type=int, default=27, help="iterations per time step p_bar")

@@ -89,7 +89,7 @@ def swarm_rows(creds: Path, duration_s: float, runs: int, work: Path) -> list[st
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.bench.security", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m tools.bench.security", description=__doc__.splitlines()[0])
     p.add_argument("--messages", type=int, default=500, help="plans per codec and bus for the latency (bounded)")
     p.add_argument("--gap-ms", type=float, default=2.0, help="pause between plans")
     p.add_argument("--duration-s", type=float, default=15.0, help="simulated seconds of each swarm run")

@@ -78,7 +78,7 @@ def latency_s(codec, horizon: int, endpoint: str, messages: int, gap_s: float, s
 
 def main(argv: list[str] | None = None) -> int:
     """Prints the Markdown rows; returns the exit code."""
-    p = argparse.ArgumentParser(prog="python -m tools.bench.swarm", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m tools.bench.swarm", description=__doc__.splitlines()[0])
     p.add_argument("--messages", type=int, default=500, help="plans per codec for the latency (bounded)")
     p.add_argument("--models", type=Path, default=None, help="folder of codec bundles (default: models/)")
     p.add_argument("--gap-ms", type=float, default=2.0, help="pause between plans")

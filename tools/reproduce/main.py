@@ -241,8 +241,6 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     text = log.read_text() if log.exists() else ""
     done = {Job.from_record(rec).key: rec for rec in read_records(log)}
     todo = [j for j in jobs if j.key not in done]
-    print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go ({workers} workers)",
-          file=sys.stderr)
     progress = Progress(label, enabled=sys.stderr.isatty(), log_every_s=60.0)  # a bar, or a line a minute in a log
     started = time.time()
     parts = batches(todo, min(BATCH_SCENARIOS, max(1, math.ceil(len(todo) / max(workers, 1)))))
@@ -251,12 +249,15 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     with open(log, "a") as f:
         if text and not text.endswith("\n"):  # a line cut by a crash: end it, so the next record starts a line
             f.write("\n")
-        if workers > 1 and len(parts) > 1:
-            pool = mp.get_context("spawn").Pool(min(workers, len(parts)), initializer=configure_core)
-            results = pool.imap_unordered(run_batch, parts)
-        else:
-            pool, results = None, map(run_batch, parts)
-        try:
+        pool = None
+        try:  # a kill from the first line on still writes the session line (finally)
+            print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go "
+                  f"({workers} workers)", file=sys.stderr)
+            if workers > 1 and len(parts) > 1:
+                pool = mp.get_context("spawn").Pool(min(workers, len(parts)), initializer=configure_core)
+                results = pool.imap_unordered(run_batch, parts)
+            else:
+                results = map(run_batch, parts)
             for recs in results:
                 batch = [Job.from_record(rec) for rec in recs]
                 for job, rec in zip(batch, recs, strict=True):
@@ -527,7 +528,7 @@ def report(name: str, records: list[dict], out_dir: Path) -> str:
 
 def parser() -> argparse.ArgumentParser:
     """Returns the parser of `dmpc reproduce`."""
-    ap = argparse.ArgumentParser(prog="dmpc reproduce", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, prog="dmpc reproduce", description=__doc__.splitlines()[0])
     ap.add_argument("name", help=" | ".join((*EXPERIMENTS, "figures", "improved", "all")))
     ap.add_argument("--scenarios", type=int, default=None, help="cap on scenarios per table cell (default: the paper's)")
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
