@@ -13,6 +13,10 @@
    Checked from outside: every container with a health check
    became healthy; the run record in the `runs` volume has every step of every agent; Prometheus has
    `dmpc_info_received_ratio` for all 4 agents; every query of every dashboard panel returns a series.
+   A clean run is quiet: no alert fires during it or in the AFTER_RUN_S after it, and no container logs a line
+   at ERROR level or above (ALLOWED_ERROR_LINES, each with its reason, is empty). No side door: a PUT on the
+   swarm's keys to every TCP port listening in any container (from inside it where the port is bound to
+   loopback) and on the host reaches no subscriber; a put of an identity that may publish is the control.
 3. `docker compose stop agent-2`: the DmpcAgentDown alert fires for agent 2. The live codec trainer
    (profile trainer, image dmpc-trainer:local) learned from the plans the agents sampled: the codec
    server stores its signed version 2, and Prometheus has the trainer's metrics.
@@ -24,13 +28,15 @@
    on this machine with them (a `dmpc router` with the swarm's router.json5), stop.
 
 Progress goes to stderr; the last stdout line is one JSON object (images, healthy, agents, steps,
-info_received, panels_with_data, panels, alert, trainer, arm64, fleet, seconds). Exit 1 with the reason when a
+info_received, panels_with_data, panels, side_door, error_lines, alerts_fired_during_run, alerts_firing_at_end,
+alert, trainer, arm64, fleet, seconds). Exit 1 with the reason when a
 check fails; the containers' last log lines are printed and everything is taken down either way.
 """
 
 from __future__ import annotations
 
 import argparse
+import http.client
 import json
 import os
 import re
@@ -389,11 +395,22 @@ def trainer_phase(compose: Compose, prometheus: str, codec: str) -> dict:
             "training_seconds": round(value["dmpc_trainer_training_seconds_sum"], 1)}
 
 
+# The PUTs from inside a container (our images have Python): one line per URL, the status or why none came.
+INSIDE_PUT = """import sys, urllib.request as u
+for url in sys.argv[1:]:
+    try:
+        print("HTTP", u.urlopen(u.Request(url, b"dmpc-e2e-side-door-probe", method="PUT"), timeout=3).status)
+    except u.HTTPError as e:
+        print("HTTP", e.code)
+    except Exception as e:
+        print("no HTTP answer (%s)" % type(e).__name__)
+"""
 SIDE_DOOR_KEYS = ("state", "run", "plan/0", "input/0", "stats/0", "codec-version/shred")
 
 
 def _listening(container: str) -> list[tuple[str, int]]:
-    """Returns (address, port) of every TCP socket listening inside a container (its kernel socket table)."""
+    """Returns (address, port) of every TCP socket listening inside a container (its kernel socket table): the
+    loopback address it is bound to (Docker's DNS listens on 127.0.0.11), else 0.0.0.0."""
     out = subprocess.run(["docker", "exec", container, "cat", "/proc/net/tcp", "/proc/net/tcp6"], capture_output=True,
                          text=True, timeout=30).stdout
     found = set()
@@ -401,8 +418,11 @@ def _listening(container: str) -> list[tuple[str, int]]:
         fields = line.split()
         if len(fields) > 3 and fields[3] == "0A" and ":" in fields[1]:
             address, port = fields[1].rsplit(":", 1)
-            loopback = address in ("0100007F", "00000000000000000000000001000000")
-            found.add(("127.0.0.1" if loopback else "0.0.0.0", int(port, 16)))
+            if len(address) == 8:  # IPv4, the kernel's byte order: 0100007F is 127.0.0.1
+                ip = ".".join(str(b) for b in reversed(bytes.fromhex(address)))
+                found.add((ip if ip.startswith("127.") else "0.0.0.0", int(port, 16)))
+            else:  # IPv6: ::1, else any address
+                found.add(("::1" if address == "00000000000000000000000001000000" else "0.0.0.0", int(port, 16)))
     return sorted(found)
 
 
@@ -411,11 +431,11 @@ def _put(url: str) -> str:
     request = urllib.request.Request(url, data=b"dmpc-e2e-side-door-probe", method="PUT",
                                      headers={"Content-Type": "application/octet-stream"})
     try:
-        with urllib.request.urlopen(request, timeout=5) as reply:
+        with urllib.request.urlopen(request, timeout=3) as reply:
             return f"HTTP {reply.status}"
     except urllib.error.HTTPError as err:
         return f"HTTP {err.code}"
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, http.client.HTTPException) as err:  # a port that speaks something else (Zenoh's)
         return f"no HTTP answer ({type(err).__name__})"
 
 
@@ -443,7 +463,7 @@ def side_door_phase(compose: Compose, secrets_dir: Path) -> dict:
         ip = subprocess.run(["docker", "inspect", "-f", "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}",
                              c["Name"]], capture_output=True, text=True).stdout.split()[0]
         for address, port in _listening(c["Name"]):
-            targets.append((c["Service"], c["Name"], "inside" if address == "127.0.0.1" else ip, port))
+            targets.append((c["Service"], c["Name"], address if address != "0.0.0.0" else ip, port))
     for published in ("prometheus 9090", "router 7447"):
         host_port = compose("port", *published.split(), check=False).strip().rsplit(":", 1)[-1]
         if host_port:
@@ -458,20 +478,19 @@ def side_door_phase(compose: Compose, secrets_dir: Path) -> dict:
 
         subscriber = watcher.declare_subscriber(f"{keys.swarm_prefix('e2e')}/**", seen)
         ports = []
+        paths = [f"/{keys.swarm_prefix('e2e')}/{key}" for key in SIDE_DOOR_KEYS]
         for service, container, where, port in targets:
-            answers = set()
-            for key in SIDE_DOOR_KEYS:
-                path = f"/{keys.swarm_prefix('e2e')}/{key}"
-                if where == "inside":  # a loopback-only listener: the PUT comes from inside that container
-                    code = ("import sys, urllib.request as u\ntry:\n print(u.urlopen(u.Request(sys.argv[1], b'dmpc-e2e-side-"
-                            "door-probe', method='PUT'), timeout=5).status)\nexcept Exception as e:\n print(type(e).__name__)")
-                    proc = subprocess.run(["docker", "exec", container, "python3", "-c", code,
-                                           f"http://127.0.0.1:{port}{path}"], capture_output=True, text=True, timeout=60)
-                    answers.add(proc.stdout.strip() or f"no client in the image ({proc.returncode})")
-                else:
-                    answers.add(_put(f"http://{where}:{port}{path}"))
-            ports.append({"service": service, "port": port, "from": "inside" if where == "inside" else "host",
-                          "answers": sorted(answers)})
+            inside = where.startswith("127.") or where == "::1"
+            host = f"[{where}]" if ":" in where else where
+            urls = [f"http://{host}:{port}{path}" for path in paths]
+            if inside:  # a loopback-only listener: the PUTs come from inside that container, in one exec
+                proc = subprocess.run(["docker", "exec", container, "python3", "-c", INSIDE_PUT, *urls],
+                                      capture_output=True, text=True, timeout=120)
+                answers = set(proc.stdout.split("\n")) - {""} or {f"no client in the image ({proc.returncode})"}
+            else:
+                answers = {_put(url) for url in urls}
+            ports.append({"service": service, "address": where if inside or service == "host" else "container",
+                          "port": port, "from": "inside" if inside else "host", "answers": sorted(answers)})
         control.put(keys.stats_key("e2e", "simulator"), b"dmpc-e2e-control")
         wait("the control put on the swarm's keys", lambda: controls, 20, every_s=0.2)
         subscriber.undeclare()

@@ -30,6 +30,7 @@ docker save -o "$dir/images.tar" "${images[@]}"
 restart_usual() {
     [[ -n "${old_pid:-}" ]] && kill "$old_pid" 2>/dev/null && wait "$old_pid" 2>/dev/null || true
     rm -f "$sock"
+    unset DOCKER_HOST
     log "starting the usual engine again"
     deploy/offline/engine.sh >&2
 }

@@ -4,7 +4,8 @@
     python -m tools.bench.main --quick    # fewer repetitions, prints only
 
 Sections: one agent iteration (own step plus convex step) per N and H, closed-loop steps per
-second, and the sections of the codec and swarm benchmarks when their scripts are there.
+second, the operations per agent iteration and their floor (tools/bench/count.py), and the
+sections of the codec and swarm benchmarks when their scripts are there.
 Timings are medians over many calls; the machine is shared, so compare within one run.
 """
 
@@ -126,10 +127,10 @@ def script_sections(quick: bool) -> list[str]:
     return rows
 
 
-def plugin_sections(quick: bool) -> list[str]:
+def plugin_sections(quick: bool, modules: tuple[str, ...] = ("tools.reproduce.bench",)) -> list[str]:
     """Returns the rows of benchmark modules with `markdown(quick) -> list[str]` (the batched engine)."""
     rows: list[str] = []
-    for module in ("tools.reproduce.bench",):
+    for module in modules:
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError:
@@ -148,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{cpu.stdout.strip() or platform.processor()}, Python {platform.python_version()}.",
             "These machines are shared and noisy: read the numbers as ratios within one run.", ""]
     rows += core_section(args.quick)
+    rows += plugin_sections(args.quick, ("tools.bench.count",))
     rows += script_sections(args.quick)
     rows += plugin_sections(args.quick)
     text = "\n".join(rows) + "\n"
