@@ -4,8 +4,14 @@
     .venv/bin/python -m pytest tests/test_reference_runs.py -q                      # compare
 
 Each case runs `simulate` and `simulate_batch`; both must give the recorded poses, inputs and value
-function bit for bit on the machine that recorded them (BLAS and CPU in `fingerprint`), and within
-1e-7 elsewhere, where a different LAPACK kernel may round differently.
+function bit for bit on a machine like the one that recorded them (CPU, numpy, BLAS and the kernel OpenBLAS
+picks for this CPU: `machine_key`). Elsewhere nothing is compared: measured on 2026-12-18, an Intel Xeon whose
+OpenBLAS runs its SkylakeX (AVX-512) kernels against the recording of an AMD EPYC (Zen kernels) starts with
+last-bit differences in the Newton systems' factorisations, which the closed loop amplifies up to 1e-3 (none-n4)
+and 1 m (dct10-n3, a lossy codec). So each kind of machine has its own recording, tests/data/reference_runs*.npz:
+
+    .venv/bin/python -m tests.reference_runs --write tests/data/reference_runs-$(.venv/bin/python -m \
+        tests.reference_runs --key).npz
 """
 
 from __future__ import annotations
@@ -49,6 +55,34 @@ def fingerprint() -> str:
     return f"{cpu}|{platform.machine()}|numpy {np.__version__}|{blas.get('name')} {blas.get('version')}"
 
 
+def blas_core() -> str:
+    """Returns the kernel family OpenBLAS chose for this CPU at run time (e.g. Haswell, SkylakeX, Zen), else ''."""
+    import ctypes
+
+    for lib in sorted((Path(np.__file__).parent.parent / "numpy.libs").glob("*openblas*")):
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename"):
+            fn = getattr(ctypes.CDLL(str(lib)), name, None)
+            if fn is not None:
+                fn.restype = ctypes.c_char_p
+                return fn().decode()
+    return ""
+
+
+def machine_key() -> str:
+    """Returns the fingerprint with OpenBLAS's kernel family: one CPU model name can run different kernels."""
+    return f"{fingerprint()}|openblas core {blas_core()}"
+
+
+def recording_for(key: str, legacy: str, files: list[Path]) -> Path | None:
+    """Returns the recording made on a machine like this one: its stored key equals `key`, or (the first recording,
+    made before keys named the BLAS kernel) the plain fingerprint `legacy`; None when there is none."""
+    for path in files:
+        with np.load(path) as data:
+            if str(data["fingerprint"]) in (key, legacy):
+                return path
+    return None
+
+
 def run_case(name: str, engine: str) -> dict[str, np.ndarray]:
     """Returns {seed-field: array} of case `name` run by `simulate` or `simulate_batch`."""
     agents, seeds, seconds, codec_name, channel, plant, settings = CASES[name]
@@ -70,13 +104,21 @@ def run_case(name: str, engine: str) -> dict[str, np.ndarray]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
-    ap.add_argument("--write", type=Path, required=True, help="npz file to write the simulate runs to")
+    ap.add_argument("--write", type=Path, help="npz file to write the simulate runs to")
+    ap.add_argument("--key", action="store_true", help="print a short name of this machine's key, for the file name")
     args = ap.parse_args()
+    if args.key:
+        import hashlib
+
+        print(f"{blas_core().lower() or 'blas'}-{hashlib.sha256(machine_key().encode()).hexdigest()[:8]}")
+        return
+    if args.write is None:
+        ap.error("--write or --key")
     arrays = {}
     for name in CASES:
         arrays.update(run_case(name, "simulate"))
         print(name, flush=True)
-    np.savez_compressed(args.write, fingerprint=np.array(fingerprint()), **arrays)
+    np.savez_compressed(args.write, fingerprint=np.array(machine_key()), **arrays)
 
 
 if __name__ == "__main__":

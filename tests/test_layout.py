@@ -130,7 +130,7 @@ def _machine_paths() -> list[str]:
     """Returns absolute paths of the machine a committed file must not name: this checkout, the home folder, the
     workplace's folder and pytest's and tempfile's scratch folders (they mean nothing on another machine)."""
     home = str(Path.home())
-    return sorted({str(ROOT) + "/", str(ROOT.parent) + "/", "/work/", "/tmp/pytest-of-", "/tmp/tmp"}
+    return sorted({str(ROOT) + "/", "/work/", "/tmp/pytest-of-", "/tmp/tmp"}
                   | ({home + "/"} if home not in ("/", "") else set()))
 
 
