@@ -101,7 +101,8 @@ def simulate_batch(scenarios: Sequence[Scenario], horizon: int = 20, duration_s:
                    plant: str = "kinematic", box: InputBox | None = None,
                    plan_bytes: Callable[[int], int] | None = None,
                    on_step: Callable[[int, int, np.ndarray], None] | None = None,
-                   codec_batch: bool | None = None) -> list[SimulationResult]:
+                   codec_batch: bool | None = None,
+                   record: Callable[[int, int, np.ndarray], None] | None = None) -> list[SimulationResult]:
     """Returns the closed-loop run of each scenario, equal to `simulate` run on it alone.
 
     All scenarios must have the same number of agents. channels: one channel object per scenario
@@ -110,7 +111,8 @@ def simulate_batch(scenarios: Sequence[Scenario], horizon: int = 20, duration_s:
     iteration in one call (True), one message at a time as `simulate` does (False), or None: batch
     if the first iteration's batched round trip equals the one-at-a-time one bit for bit (it does for
     the numpy codecs and, measured, for SHRED; onnxruntime float32 kernels may round differently with
-    the batch size). wall_seconds of each result is the batch's wall time divided by S.
+    the batch size). wall_seconds of each result is the batch's wall time divided by S. record(t, p, plans (S, H, 2))
+    receives every scenario's agent 0's own block u_0^[p](.|t) for p = 0..p_bar, as `simulate`'s record does.
     """
     if not scenarios:
         return []
@@ -138,8 +140,12 @@ def simulate_batch(scenarios: Sequence[Scenario], horizon: int = 20, duration_s:
     for t in range(steps):
         poses_log[t] = team.poses
         for p in range(solver.iterations_per_step):
+            if record:
+                record(t, p, team.views[:, 0, 0].copy())
             proposals = team.propose()
             team.combine(exchange(t, p, proposals, team.views))
+        if record:
+            record(t, solver.iterations_per_step, team.views[:, 0, 0].copy())
         values[t] = team.value_function[:, 0]
         inputs_log[t] = team.applied_inputs()
         team.end_step(inputs_log[t])

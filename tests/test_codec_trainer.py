@@ -144,6 +144,28 @@ def test_recording_one_short_scenario_and_its_fingerprint(tmp_path):
         load(tmp_path / "q.npz")
 
 
+def test_the_batched_recording_gives_the_plans_of_one_simulate_per_scenario_bit_for_bit():
+    """The recording runs its scenarios in lockstep (dmpc.batch); the plans are those of one `simulate` each, as the
+    recordings before it were made, so their fingerprints do not change."""
+    from dmpc.agent import SolverConfig
+    from dmpc.closed_loop import simulate
+    from dmpc.scenarios import training_scenario
+    from services.codec_trainer.record import batches, record_batch
+
+    jobs = [(seed, 20, 2.0, 3) for seed in (0, 3, 11)] + [(seed, 22, 2.0, 3) for seed in (5, 8)]
+    groups = batches(jobs, size=2)
+    assert [[j[0] for j in g] for g in groups] == [[0, 3], [11], [5, 8]]
+    for group in groups:
+        for (seed, horizon, plans), job in zip(record_batch(group), group, strict=True):
+            alone: list[np.ndarray] = []
+            simulate(training_scenario(seed), horizon=horizon, duration_s=2.0, solver=SolverConfig(iterations_per_step=3),
+                     record=lambda t, p, plan, alone=alone: alone.append(plan))
+            assert (seed, horizon) == job[:2]
+            assert np.array_equal(plans, np.asarray(alone, dtype=np.float32)), (seed, horizon)
+    with pytest.raises(ValueError, match="seed only"):
+        record_batch([(0, 20, 2.0, 3), (1, 21, 2.0, 3)])
+
+
 def test_a_recording_stopped_part_way_goes_on_with_the_scenarios_it_has_not_got(tmp_path):
     from services.codec_trainer.config import RecordConfig
     from services.codec_trainer.record import record

@@ -3,7 +3,8 @@
     python -m services.codec_trainer.record --scenarios 8 --out build/codec_trainer/plans.npz
 
 N = 2 training scenarios (start centre in [-10, 10) m, goal at the origin, 50 s) run through the
-core's closed loop; H = 20 for the main set and H = 21..25 on a random subset of the same scenarios.
+core's batched closed loop (dmpc.batch, up to BATCH_SCENARIOS scenarios of one H in lockstep: the same plans
+as one `simulate` each); H = 20 for the main set and H = 21..25 on a random subset of the same scenarios.
 The result is one compressed .npz (no pickle): `h<H>` float32 (S, H, 2) plans in physical units,
 `seeds_h<H>` and `fingerprint` (sha256 of the arrays and the recording settings).
 """
@@ -24,18 +25,37 @@ import numpy as np
 from services.codec_trainer.config import RecordConfig
 from services.environment import configure_core
 
+BATCH_SCENARIOS = 50  # scenarios of one H run in lockstep by the batched engine (dmpc.batch): a kill costs one batch
+
 
 def record_scenario(task: tuple[int, int, float, int]) -> tuple[int, int, np.ndarray]:
     """Returns (seed, H, plans (T * (p_bar + 1), H, 2) float32) of one training scenario."""
+    return record_batch([task])[0]
+
+
+def record_batch(tasks: list[tuple[int, int, float, int]]) -> list[tuple[int, int, np.ndarray]]:
+    """Returns (seed, H, plans (T * (p_bar + 1), H, 2) float32) of training scenarios sharing H, T_end and p_bar, run
+    in lockstep by the batched engine: bit for bit the plans one `simulate` per scenario records (tests)."""
     from dmpc.agent import SolverConfig
-    from dmpc.closed_loop import simulate
+    from dmpc.batch import simulate_batch
     from dmpc.scenarios import training_scenario
 
-    seed, horizon, duration_s, iterations = task
-    plans: list[np.ndarray] = []
-    simulate(training_scenario(seed), horizon=horizon, duration_s=duration_s,
-             solver=SolverConfig(iterations_per_step=iterations), record=lambda t, p, plan: plans.append(plan))
-    return seed, horizon, np.asarray(plans, dtype=np.float32)
+    horizon, duration_s, iterations = tasks[0][1:]
+    if any(task[1:] != tasks[0][1:] for task in tasks):
+        raise ValueError("record_batch: the scenarios of a batch may differ in the seed only")
+    plans: list[np.ndarray] = []  # (S, H, 2) per (t, p)
+    simulate_batch([training_scenario(task[0]) for task in tasks], horizon=horizon, duration_s=duration_s,
+                   solver=SolverConfig(iterations_per_step=iterations), record=lambda t, p, block: plans.append(block))
+    stacked = np.asarray(plans, dtype=np.float32)  # (T * (p_bar + 1), S, H, 2)
+    return [(task[0], horizon, np.ascontiguousarray(stacked[:, k])) for k, task in enumerate(tasks)]
+
+
+def batches(jobs: list[tuple[int, int, float, int]], size: int = BATCH_SCENARIOS) -> list[list[tuple[int, int, float, int]]]:
+    """Returns the jobs in batches of at most `size` that share H, T_end and p_bar, in the order given."""
+    groups: dict[tuple, list] = {}
+    for job in jobs:
+        groups.setdefault(job[1:], []).append(job)
+    return [group[k : k + size] for group in groups.values() for k in range(0, len(group), size)]
 
 
 def tasks(config: RecordConfig) -> list[tuple[int, int, float, int]]:
@@ -82,15 +102,21 @@ def record(config: RecordConfig, out: Path, log=sys.stderr) -> dict:
     if len(todo) < len(jobs):
         print(f"record: resuming with {len(jobs) - len(todo)} of {len(jobs)} scenarios from {parts}", file=log, flush=True)
     ctx = multiprocessing.get_context("fork")
+    # Batches small enough that every worker has some: the engine's gain is per batch, the workers' across them.
+    size = max(1, min(BATCH_SCENARIOS, -(-len(todo) // max(1, config.workers))))
+    done, reported = 0, 0
     with ctx.Pool(config.workers) as pool:
-        for k, (seed, horizon, plans) in enumerate(pool.imap_unordered(record_scenario, todo), 1):
-            tmp = parts / f"h{horizon}_s{seed}.tmp.npy"
-            np.save(tmp, plans, allow_pickle=False)
-            tmp.replace(parts / f"h{horizon}_s{seed}.npy")  # whole or absent, whenever the run stops
-            results.setdefault(horizon, []).append((seed, plans))
-            if k % max(1, len(todo) // 20) == 0 or k == len(todo):
+        for batch in pool.imap_unordered(record_batch, batches(todo, size)):
+            for seed, horizon, plans in batch:
+                tmp = parts / f"h{horizon}_s{seed}.tmp.npy"
+                np.save(tmp, plans, allow_pickle=False)
+                tmp.replace(parts / f"h{horizon}_s{seed}.npy")  # whole or absent, whenever the run stops
+                results.setdefault(horizon, []).append((seed, plans))
+            done += len(batch)
+            if done - reported >= max(1, len(todo) // 20) or done == len(todo):
+                reported = done
                 elapsed = time.perf_counter() - started
-                print(f"record: {k}/{len(todo)} scenarios, {elapsed:.0f} s, eta {elapsed / k * (len(todo) - k):.0f} s",
+                print(f"record: {done}/{len(todo)} scenarios, {elapsed:.0f} s, eta {elapsed / done * (len(todo) - done):.0f} s",
                       file=log, flush=True)
     arrays: dict[str, np.ndarray] = {}
     for horizon, runs in sorted(results.items()):

@@ -16,7 +16,6 @@ it attributes); Python (with numpy's elementwise work) is what remains. Prints M
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from collections import Counter
@@ -355,11 +354,9 @@ def markdown(quick: bool) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="10 steps per size instead of 40, one run instead of 5")
-    args = ap.parse_args(argv)
-    print("\n".join(markdown(args.quick)))
-    return 0
+    from tools.bench.main import section_cli
+
+    return section_cli(markdown, __doc__.splitlines()[0], argv, "10 steps per size instead of 40, one run instead of 5")
 
 
 if __name__ == "__main__":

@@ -139,6 +139,14 @@ def plugin_sections(quick: bool, modules: tuple[str, ...] = ("tools.reproduce.be
     return rows
 
 
+def section_cli(markdown, description: str, argv: list[str] | None, quick_help: str = "fewer repetitions") -> int:
+    """Returns 0 after printing the rows of a section module's `markdown(quick)` (its `python -m` command)."""
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=description)
+    ap.add_argument("--quick", action="store_true", help=quick_help)
+    print("\n".join(markdown(ap.parse_args(argv).quick)))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")

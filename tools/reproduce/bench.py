@@ -10,7 +10,6 @@ rates move with the load.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -222,11 +221,9 @@ def markdown(quick: bool) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args(argv)
-    print("\n".join(markdown(args.quick)))
-    return 0
+    from tools.bench.main import section_cli
+
+    return section_cli(markdown, __doc__.splitlines()[0], argv)
 
 
 if __name__ == "__main__":
