@@ -367,3 +367,19 @@ def test_the_manifest_records_the_builds_own_time_boxes_not_the_exports_flags():
     training = {"train_seconds": 600.0, "max_epochs": 200, "search_seconds": 180.0, "trial_epochs": 4}
     assert trainer_main.scaled(config, training)["final"]["seconds"] == 600.0
     assert trainer_main.scaled(config)["final"]["seconds"] == config.train.train_seconds == 420.0
+
+
+def test_the_papers_table_settings_replace_the_search():
+    from services.codec_trainer.config import PAPER_TABLE, TrainConfig
+    from services.codec_trainer.train import arch_from, paper_table_params
+
+    params = paper_table_params("shred")
+    arch = arch_from("shred", params)
+    assert (arch.layers, arch.activation, arch.inner, arch.outer) == (2, "tanh", 25, 35)
+    assert params["batch"] == 1024 and params["lr"] == 1e-3 and "lr" in params["paper_leaves_open"]
+    for name in PAPER_TABLE:
+        assert arch_from(name, paper_table_params(name)).layers == 2 and paper_table_params(name)["batch"] in (256, 1024)
+    assert "activation" in paper_table_params("lstmp")["paper_leaves_open"]
+    assert "activation" not in paper_table_params("lstm-fflh")["paper_leaves_open"]  # the Table gives tanh
+    with pytest.raises(ValueError, match="Table has no settings of"):
+        TrainConfig(paper_settings=True, codecs=("shred", "ae"))

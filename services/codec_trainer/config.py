@@ -23,6 +23,19 @@ CODECS = NAMES + VARIANTS
 
 # The paper's numbers (section 4), for the manifests' record of what was scaled down.
 PAPER = {"scenarios_main": 2000, "scenarios_per_extra_horizon": 200, "max_epochs": 200}
+# The paper's Table "Hyperparameter settings" (its best setting per codec). What it leaves open is ours, and each
+# manifest says so (`training.settings_from`, `training.paper_leaves_open`): the learning rate (its grid is 1e-3 and
+# 1e-2; 1e-3 here), the activation of Cell LSTM and LSTMP (no FFL or FNN layer uses one) and of LSTM+FFL (tanh: it
+# "outperformed the ReLU activation function in testing"); AE is the prior work's and not in the Table.
+PAPER_TABLE = {
+    "shred": {"layers": 2, "activation": "tanh", "inner": 25, "outer": 35, "batch": 1024},
+    "cell-lstm": {"layers": 2, "activation": "tanh", "batch": 256},
+    "lstmp": {"layers": 2, "activation": "tanh", "batch": 256},
+    "lstm-ffl": {"layers": 2, "activation": "tanh", "batch": 256},
+    "lstm-fflh": {"layers": 2, "activation": "tanh", "batch": 256},
+}
+PAPER_LR = 1e-3
+PAPER_VALIDATION_MSE = {"shred": 3.9e-4, "cell-lstm": 9.3e-4, "lstmp": 1.3e-3, "lstm-ffl": 5.7e-4, "lstm-fflh": 5.9e-4}
 
 
 class RecordConfig(BaseModel):
@@ -68,6 +81,8 @@ class TrainConfig(BaseModel):
                            "later (train.stitch_pairs; no new recording); 0: the recorded horizons only (the paper)")
     long_horizon: int = Field(30, ge=0, description="a second decoder unrolled to this H serves max_horizon+1.."
                               "long_horizon (the paper tests up to 30); 0: none")
+    paper_settings: bool = Field(False, description="train each paper codec with the paper's Table settings (PAPER_TABLE, "
+                                 "lr PAPER_LR) instead of a search")
     arch_from: Path | None = Field(None, description="a models folder: each scaled variant (<name>-s) takes its paper "
                                    "codec's settings (layers, activation, sizes, lr, batch) from <name>/manifest.json "
                                    "there instead of a search, so the two differ only in the scaling")
@@ -77,6 +92,9 @@ class TrainConfig(BaseModel):
         unknown = set(self.codecs) - set(CODECS)
         if unknown:
             raise ValueError(f"unknown codecs {sorted(unknown)}; known: {', '.join(CODECS)}")
+        if self.paper_settings and set(self.codecs) - set(PAPER_TABLE):
+            raise ValueError(f"the paper's Table has no settings of {sorted(set(self.codecs) - set(PAPER_TABLE))} "
+                             f"(it has {', '.join(PAPER_TABLE)}): pass --codecs")
         if self.min_horizon > self.max_horizon:
             raise ValueError("min_horizon must be <= max_horizon")
         if self.long_horizon and self.long_horizon <= self.max_horizon:

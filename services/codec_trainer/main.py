@@ -152,7 +152,8 @@ def _build_config(args) -> BuildConfig:
     changes: dict = {}
     if args.codecs:
         changes["codecs"] = tuple(args.codecs.split(","))
-    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials", "arch_from", "stitch_to"):
+    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials", "arch_from", "stitch_to",
+                 "paper_settings"):
         if getattr(args, flag, None) is not None:
             changes[flag] = getattr(args, flag)
     if changes:
@@ -189,6 +190,9 @@ def train_parser() -> argparse.ArgumentParser:
         s.add_argument("--search-seconds", type=float, default=None, help="Optuna time box per codec")
         s.add_argument("--train-seconds", type=float, default=None, help="final training time box per codec")
         s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
+        s.add_argument("--paper-settings", action="store_true", default=None,
+                       help="the paper's Table settings for each paper codec (layers, activation, sizes, batch; "
+                            "lr 1e-3) instead of an Optuna search; the manifest says what the paper leaves open")
         s.add_argument("--arch-from", type=Path, default=None,
                        help="models folder: each <name>-s takes the settings of <name>'s bundle there (no search)")
         s.add_argument("--signing-key", type=Path, default=None,

@@ -287,6 +287,8 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
     if params is None:  # a new training: its settings are kept beside its checkpoint, for the next sitting
         if config.arch_from is not None and parse_name(name)[1]:
             params = paper_codec_params(config.arch_from, name)
+        elif config.paper_settings:
+            params = paper_table_params(name)
         else:
             params = search(name, data, config, work, log, tag=fingerprint[:12])
         partial.parent.mkdir(parents=True, exist_ok=True)
@@ -306,6 +308,7 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
         "training": {**res, "objective": "relative" if arch.scaled else "mse", "lr": params["lr"], "batch": params["batch"],
                      "search_trials": params.get("search_trials", 0), "search_best": params.get("search_best"),
                      "settings_from": params.get("settings_from", "search"), "stitched_horizons": stitched,
+                     **({"paper_leaves_open": params["paper_leaves_open"]} if "paper_leaves_open" in params else {}),
                      "train_sequences": {str(h): len(v) for h, v in data.train.items()},
                      "val_sequences": {str(h): len(v) for h, v in data.val.items()},
                      "max_epochs": config.max_epochs, "trial_epochs": config.trial_epochs,
@@ -316,6 +319,20 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
     print(f"{name}: done, validation MSE {record['validation_loss']:.3e} ({res['stopped']} after {res['epochs']} epochs)",
           file=log, flush=True)
     return record
+
+
+def paper_table_params(name: str) -> dict:
+    """Returns the paper's Table settings of a paper codec (config.PAPER_TABLE), with what the paper leaves open."""
+    from services.codec_trainer.config import PAPER_LR, PAPER_TABLE
+
+    table = PAPER_TABLE[name]
+    open_ = {"lr": f"{PAPER_LR:g} (the paper's grid: 1e-3, 1e-2)"}
+    if name in ("cell-lstm", "lstmp"):
+        open_["activation"] = "unused (no FFL or FNN layer)"
+    elif name == "lstm-ffl":
+        open_["activation"] = "tanh (the Table lists tanh/relu; tanh did better in the paper's testing)"
+    return {"inner": 25, "outer": 35, **table, "lr": PAPER_LR, "search_trials": 0,
+            "settings_from": "the paper's Table (Hyperparameter settings)", "paper_leaves_open": open_}
 
 
 def paper_codec_params(models: Path, name: str) -> dict:
