@@ -47,7 +47,7 @@ def read_manifest(bundle: Path, kind: str) -> dict:
         raise CodecError(f"codec bundle {bundle}: no manifest.json (run `dmpc train build`)")
     try:
         manifest = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:  # RecursionError: nested too deep
         raise CodecError(f"codec bundle {bundle}: manifest.json is not valid JSON ({err})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("kind") != kind:
         raise CodecError(f"codec bundle {bundle}: manifest is not a {FORMAT} {kind!r} manifest")
@@ -97,7 +97,7 @@ class OnnxCodec:
             self.size = int(m["latent_size"])
             lo, hi = (int(v) for v in m["horizon_range"])
             self.reverse = m["decoder_output"] == "reverse_steps"
-        except (KeyError, TypeError, ValueError) as err:
+        except (KeyError, TypeError, ValueError, OverflowError) as err:  # OverflowError: int(Infinity)
             raise CodecError(f"codec bundle {bundle}: manifest field missing or malformed ({err})") from None
         if not (1 <= lo <= hi and self.size >= 1):
             raise CodecError(f"codec bundle {bundle}: bad horizon range or latent size in manifest")
@@ -106,7 +106,7 @@ class OnnxCodec:
         try:  # decoders: the shortest graph that covers H runs (fewer unrolled steps)
             listed = m.get("decoders") or [{"file": "decoder.onnx", "steps": hi}]
             files = sorted((int(d["steps"]), str(d["file"])) for d in listed)
-        except (KeyError, TypeError, ValueError) as err:
+        except (KeyError, TypeError, ValueError, OverflowError) as err:
             raise CodecError(f"codec bundle {bundle}: manifest `decoders` malformed ({err})") from None
         if files[-1][0] != hi or any(f not in m["files"] for _, f in files):
             raise CodecError(f"codec bundle {bundle}: manifest `decoders` do not match horizon_range and files")
@@ -192,7 +192,7 @@ def installed(models_dir: Path | None = None) -> list[str]:
         try:
             if json.loads(manifest.read_text()).get("kind") == "onnx":
                 names.append(manifest.parent.name)
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError, AttributeError, RecursionError):
             continue
     return names
 

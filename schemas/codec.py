@@ -49,7 +49,7 @@ class CodecBundle(BaseModel):
     def _matches_manifest(self) -> CodecBundle:
         try:
             listed = json.loads(self.manifest)["files"]
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, RecursionError):  # RecursionError: JSON nested too deep
             raise ValueError("manifest is not JSON with a 'files' table") from None
         if not isinstance(listed, dict) or set(listed) != set(self.files):
             raise ValueError(f"files {sorted(self.files)} differ from the manifest's {sorted(listed)}")

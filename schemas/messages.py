@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema, model_validator
 
 MAX_AGENTS = 64
 MAX_HORIZON = 128
@@ -62,7 +62,7 @@ Input2 = _array(None, 2, length=2)
 
 AgentId = Annotated[int, Field(ge=0, lt=MAX_AGENTS)]
 Step = Annotated[int, Field(ge=0, le=MAX_STEPS)]
-Count = Annotated[int, Field(ge=0)]
+Count = Annotated[int, Field(ge=0, le=2**63 - 1)]  # int64: the run record counts in numpy
 Seconds = Annotated[float, Field(ge=0.0)]
 Name = Annotated[str, Field(pattern=NAME_PATTERN)]
 
@@ -154,6 +154,12 @@ class ScenarioModel(Message):
     initial: Poses
     goal: Pose
     formation: Offsets
+
+    @model_validator(mode="after")
+    def _one_formation(self) -> ScenarioModel:
+        if len(self.formation) != len(self.initial):
+            raise ValueError(f"{len(self.initial)} initial poses but {len(self.formation)} formation offsets")
+        return self
 
 
 class RunControl(Message):

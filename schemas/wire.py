@@ -126,7 +126,8 @@ def decode_plan(data: bytes) -> PlanFields:
     items = _unpack(data)
     if type(items) is list and len(items) == 9 and type(items[0]) is int and items[0] == SCHEMA_VERSION:
         _, kind, agent, t, p, codec, payload, republish, sent_s = items
-        if (kind == "plan" and type(agent) is int and 0 <= agent < MAX_AGENTS and type(t) is int and 0 <= t <= MAX_STEPS
+        if (type(kind) is str and kind == "plan"  # an array's == compares per element: no truth value
+                and type(agent) is int and 0 <= agent < MAX_AGENTS and type(t) is int and 0 <= t <= MAX_STEPS
                 and type(p) is int and 0 <= p < MAX_ITERATIONS and type(codec) is str and _NAME.fullmatch(codec)
                 and type(payload) is bytes and len(payload) <= MAX_PAYLOAD_BYTES and type(republish) is bool
                 and type(sent_s) is float and math.isfinite(sent_s)):
@@ -153,13 +154,14 @@ def _unpack(data: bytes):
 def _validate(items, model: type[M]) -> M:
     """Returns the message of type `model` an unpacked [version, kind, ...] array holds; raises WireError."""
     names, kind, _ = _layout(model)
-    if isinstance(items, list) and items and items[0] != SCHEMA_VERSION:
+    # An array compares element-wise (its truth value raises ValueError): it is neither a version nor a kind.
+    if isinstance(items, list) and items and (isinstance(items[0], np.ndarray) or items[0] != SCHEMA_VERSION):
         first = items[0]
         raise VersionError(first if isinstance(first, int) and not isinstance(first, bool) else None)
     items = items[1:] if isinstance(items, list) else items
     if not isinstance(items, list) or len(items) != len(names):
         raise WireError(f"expected an array of {len(names)} fields for {model.__name__}")
-    if items[0] != kind:
+    if not isinstance(items[0], str) or items[0] != kind:
         raise WireError(f"expected a {kind!r} message, got kind {str(items[0])[:40]!r}")
     try:
         return model.model_validate(_nested(model, dict(zip(names, items, strict=True))))

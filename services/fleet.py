@@ -61,7 +61,7 @@ class Fleet:
         """Returns the fleet of a TOML file; raises FleetError naming the bad entry."""
         try:
             data = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as err:
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError) as err:  # RecursionError: nested too deep
             raise FleetError(f"{path}: {err}") from None
         try:
             agents = [AgentHost(i, str(a["host"]), int(a.get("metrics_port", 9100)))
@@ -72,7 +72,7 @@ class Fleet:
                         environment={str(k): str(v) for k, v in data.get("environment", {}).items()}, secrets=secrets)
         except KeyError as err:
             raise FleetError(f"{path}: missing {err.args[0]!r}") from None
-        except (TypeError, ValueError) as err:
+        except (TypeError, ValueError, AttributeError, OverflowError) as err:  # e.g. environment = [1], metrics_port = inf
             raise FleetError(f"{path}: {err}") from None
         if len(agents) < 2:
             raise FleetError(f"{path}: a formation needs at least 2 [[agent]] tables, found {len(agents)}")
@@ -80,8 +80,10 @@ class Fleet:
             meta = secrets / "swarm.json"
             try:
                 made_for = json.loads(meta.read_text())
-            except (OSError, ValueError) as err:
+            except (OSError, ValueError, RecursionError) as err:
                 raise FleetError(f"{path}: secrets = {data['secrets']!r}: {err}") from None
+            if not isinstance(made_for, dict) or not isinstance(made_for.get("agents"), int) or "swarm" not in made_for:
+                raise FleetError(f"{path}: secrets = {data['secrets']!r}: {meta.name} is not the one of `dmpc secure init`")
             if made_for["swarm"] != fleet.swarm or made_for["agents"] < len(agents):
                 raise FleetError(f"{path}: the secrets are for swarm {made_for['swarm']!r} with {made_for['agents']} "
                                  f"agents, the fleet is {fleet.swarm!r} with {len(agents)}")

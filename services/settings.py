@@ -30,6 +30,9 @@ from services.environment import configure_core
 
 S = TypeVar("S", bound="ConnectionSettings")
 Endpoints = Annotated[list[str], NoDecode]
+# Zenoh's JSON5 parser recurses per bracket and overflows the stack (a segfault, not an error) at about 20 000
+# nested brackets; a Zenoh config nests 6 deep.
+MAX_CONFIG_DEPTH = 100
 
 
 class SettingsError(Exception):
@@ -85,6 +88,12 @@ def load_zenoh_config(path: Path) -> zenoh.Config:
     A relative `transport/auth/usrpwd/dictionary_file` is taken relative to the file's folder (the router
     config of `dmpc secure init` names users.txt beside it)."""
     try:
+        depth = _depth(Path(path).read_bytes())
+    except (OSError, ValueError):  # unreadable: Zenoh names the reason below
+        depth = 0
+    if depth > MAX_CONFIG_DEPTH:
+        raise SettingsError(f"Zenoh config {path}: brackets nested {depth} deep (at most {MAX_CONFIG_DEPTH})")
+    try:
         conf = zenoh.Config.from_file(str(path))
     except zenoh.ZError as err:
         first = str(err).splitlines()[0][:300]
@@ -95,15 +104,30 @@ def load_zenoh_config(path: Path) -> zenoh.Config:
     return conf
 
 
+def _depth(text: bytes) -> int:
+    """Returns the deepest nesting of [ and { in a text (brackets inside strings and comments count too)."""
+    depth = deepest = 0
+    for byte in text:
+        if byte in b"[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif byte in b"]}":
+            depth -= 1
+    return deepest
+
+
 def zenoh_config(settings: ConnectionSettings) -> zenoh.Config:
     """Returns the Zenoh configuration of these settings: the --zenoh-config file's, with the flags given on top."""
     conf = load_zenoh_config(settings.zenoh_config) if settings.zenoh_config else zenoh.Config()
     if settings.zenoh_config is None or "mode" in settings.model_fields_set:
         conf.insert_json5("mode", json.dumps(settings.mode))
-    if settings.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
-    if settings.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    try:
+        if settings.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
+        if settings.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    except zenoh.ZError as err:  # an endpoint Zenoh cannot parse, e.g. --connect 192.168.1.10:7447 without tcp/
+        raise SettingsError(f"--connect/--listen: {str(err).splitlines()[0][:300]}") from None
     if settings.no_multicast_scouting:
         conf.insert_json5("scouting/multicast/enabled", "false")
     return conf

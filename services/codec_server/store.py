@@ -42,7 +42,7 @@ def probe(folder: Path, name: str) -> None:
     try:
         latents = codec.encode(plans)
         rebuilt = codec.decode(latents, horizon)
-    except (CodecError, ValueError, RuntimeError) as err:
+    except Exception as err:  # onnxruntime raises its own types (Fail, ...) for a graph that loads but cannot run
         raise BundleError(f"{name}: the networks fail on probe plans ({err})") from None
     if rebuilt.shape != plans.shape or not (np.all(np.isfinite(latents)) and np.all(np.isfinite(rebuilt))):
         raise BundleError(f"{name}: the networks give non-finite or misshapen output on probe plans")

@@ -138,23 +138,25 @@ class MetricsNode(Node):
             folder = self.config.out if self.config.flat else self.config.out / msg.run_id
             self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
             self.log.info("recording run %s into %s", msg.run_id, folder)
-        elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id:
+        elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id and not self._misfit(rec, msg):
             self.run_over = True
             self.stop_msg, self.stop_at = msg, time.monotonic() + STATS_GRACE_S
 
     def _on_step(self, step: StepRecord) -> None:
         rec = self.record
         if rec and step.run_id == rec.start.run_id:
+            if self._misfit(rec, step):
+                return
             rec.step(step)
             self.last_t = step.t
             SWARM_TIME_STEP.labels(*self.ids).set(step.t)
             SWARM_VALUE_FUNCTION.labels(*self.ids).set(rec.value_of(step))
-        elif self.closing and step.run_id == self.closing[0].start.run_id:
+        elif self.closing and step.run_id == self.closing[0].start.run_id and not self._misfit(self.closing[0], step):
             self.closing[0].step(step)
 
     def _on_agent_stats(self, stats: AgentStats) -> None:
         rec = self.record
-        if rec:
+        if rec and not self._misfit(rec, stats):
             rec.agent_stats(stats)
             version = str(max(s.codec_version for s in rec.latest.values()))
             if version != self.ids[2]:
@@ -163,6 +165,15 @@ class MetricsNode(Node):
             expected = sum(s.expected for s in rec.latest.values())
             in_time = sum(s.in_time for s in rec.latest.values())
             SWARM_INFO_RECEIVED.labels(*self.ids).set(in_time / expected if expected else 1.0)
+
+    def _misfit(self, rec: RunRecord, msg: RunControl | StepRecord | AgentStats) -> bool:
+        """Returns True, after counting it invalid, for a valid message that does not fit the run's N robots."""
+        if rec.fits(msg):
+            return False
+        SWARM_INVALID.labels(*self.ids, "run" if isinstance(msg, RunControl) else "stats").inc()
+        self.log.debug("dropped a %s message that does not fit the %d robots of run %s", msg.kind, rec.agents,
+                       rec.start.run_id)
+        return True
 
     def _relabel(self, codec: str, version: str) -> None:
         """Returns nothing; moves the swarm's gauges to the series of codec@version (the old series go; the caller

@@ -53,6 +53,16 @@ class RunRecord:
         self.record.write(json.dumps(obj) + "\n")
         self.record.flush()
 
+    def fits(self, msg: StepRecord | AgentStats | RunControl) -> bool:
+        """Returns whether a valid message of this run is of its N robots (one of another N would break the record)."""
+        n = self.agents
+        match msg:
+            case StepRecord():
+                return len(msg.poses) == len(msg.inputs) == len(msg.values) == n and all(i < n for i in msg.missing)
+            case AgentStats():
+                return msg.agent < n
+        return msg.final_poses is None or len(msg.final_poses) == n
+
     def agent_stats(self, stats: AgentStats) -> None:
         old = self.latest.get(stats.agent)
         if old is None or stats.t >= old.t:

@@ -225,20 +225,23 @@ def run_batch(jobs: list[Job]) -> list[dict]:
 
 
 def read_records(log: Path) -> list[dict]:
-    """Returns the records of a JSON-lines file (none if there is no file), without a line cut by a crash."""
+    """Returns the records of a JSON-lines file (none if there is no file), without a line cut by a crash or any
+    other line that is not a JSON object."""
     records = []
-    for line in (log.read_text() if log.exists() else "").splitlines():
+    for line in (log.read_text(errors="replace") if log.exists() else "").splitlines():
         try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
+            record = json.loads(line)
+        except (ValueError, RecursionError):  # cut or garbled (JSONDecodeError), or nested too deep
             continue
+        if isinstance(record, dict):
+            records.append(record)
     return records
 
 
 def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]:
     """Returns the records of all jobs, running only those not in `log` yet (resumable)."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    text = log.read_text() if log.exists() else ""
+    text = log.read_text(errors="replace") if log.exists() else ""
     done = {Job.from_record(rec).key: rec for rec in read_records(log)}
     todo = [j for j in jobs if j.key not in done]
     progress = Progress(label, enabled=sys.stderr.isatty(), log_every_s=60.0)  # a bar, or a line a minute in a log

@@ -111,10 +111,11 @@ def _int(values: dict, key: str, low: int, high: int, problems: list[str], defau
             problems.append(f"{key} is missing: {_HINTS[key]}")
         return default
     text = values[key]
-    if not re.fullmatch(r"[0-9]+", text) or not low <= int(text) <= high:
+    digits = text.lstrip("0") or "0"  # int() refuses more than 4300 digits
+    if not re.fullmatch(r"[0-9]+", text) or len(digits) > 9 or not low <= int(digits) <= high:
         problems.append(f"{key}={text}: must be a whole number from {low} to {high}")
         return default
-    return int(text)
+    return int(digits)
 
 
 _HINTS = {
@@ -132,7 +133,9 @@ def _zenoh_credentials(path: Path, agent_id: int, problems: list[str]) -> None:
         conf = json.loads(text)
         tls = conf["transport"]["link"]["tls"]
         user = conf["transport"]["auth"]["usrpwd"]["user"]
-    except (ValueError, KeyError, TypeError):
+        if not isinstance(tls, dict):
+            raise TypeError("tls is not an object")
+    except (ValueError, KeyError, TypeError, RecursionError):  # RecursionError: JSON nested too deep
         problems.append(f"{path.name}: not a client config of `dmpc secure init` (secrets/clients/agent-{agent_id}.json5)")
         return
     missing = [k for k in ("root_ca_certificate_base64", "connect_certificate_base64", "connect_private_key_base64")
