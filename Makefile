@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: setup demo simulate test lint bench models models-paper models-quick schemas swarm images e2e secrets reproduce system-deps clean \
+.PHONY: setup demo simulate test lint bench models models-paper models-paper-table models-quick schemas swarm images e2e secrets reproduce system-deps clean \
 	pi-image pi-image-test grafana-password
 
 setup: $(STAMP)
@@ -46,6 +46,14 @@ models: setup
 # codec each time; run it again until every codec's training says early_stop or max_epochs, then copy the bundles.
 models-paper: setup
 	nice -n 5 $(VENV)/bin/dmpc train build --paper-scale --out build/models-paper
+
+# The paper's codecs with the paper's Table settings at its scale (issue 26), SHRED first: one sitting of TRAIN_S
+# seconds per codec (default 3000) that goes on after the last epoch of the one before. The work folder is in git
+# (results/paper-table: the small checkpoints and the training records; the 268 MB recording is not, and is made
+# again in about 5 minutes by the batched engine when missing), so a fresh clone of the same kind of machine resumes.
+models-paper-table: setup
+	nice -n 19 $(VENV)/bin/dmpc train build --paper-scale --paper-settings --codecs $(or $(CODECS),shred) \
+	  --train-seconds $(or $(TRAIN_S),3000) --work results/paper-table --out build/models-paper-table
 
 models-quick: setup
 	$(VENV)/bin/dmpc train build --quick --out build/models-quick

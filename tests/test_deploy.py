@@ -873,3 +873,13 @@ def test_scripts_parse_and_pass_shellcheck(script):
 def test_no_host_name_of_a_mirror_is_written_into_the_scripts():
     for script in SCRIPTS:
         assert not re.search(r"https?://(?!127\.0\.0\.1)[\w.-]+\.(org|net|com)", script.read_text()), script.name
+
+
+def test_the_engine_check_refuses_with_one_line_when_no_engine_answers(tmp_path):
+    # The version checks themselves need an engine (`make e2e` runs them; deploy/offline/try-engine.sh on 20.10);
+    # without one the check must still stop before anything starts, saying where it looked.
+    if shutil.which("docker") is None:
+        pytest.skip("no docker CLI")
+    proc = subprocess.run([str(ROOT / "deploy" / "offline" / "engine.sh"), "--check"], capture_output=True, text=True,
+                          timeout=60, env={**os.environ, "DOCKER_HOST": f"unix://{tmp_path}/none.sock"})
+    assert proc.returncode == 1 and f"no Docker engine answers at unix://{tmp_path}/none.sock" in proc.stderr

@@ -115,8 +115,12 @@ check_versions() {
     local api compose
     api=$(docker version --format '{{.Server.APIVersion}}' 2>/dev/null || true)
     compose=$(docker compose version --short 2>/dev/null | sed 's/^v//' || true)
-    if [[ -z "$api" ]] || ! version_ge "$api" "$MIN_ENGINE_API"; then
-        log "the Docker engine speaks API ${api:-?} ($(docker version --format '{{.Server.Version}}' 2>/dev/null || echo '?')); compose.yaml needs API $MIN_ENGINE_API (Engine 20.10) or later"
+    if [[ -z "$api" ]]; then
+        log "no Docker engine answers at ${DOCKER_HOST:-unix:///var/run/docker.sock}"
+        exit 1
+    fi
+    if ! version_ge "$api" "$MIN_ENGINE_API"; then
+        log "the Docker engine $(docker version --format '{{.Server.Version}}' 2>/dev/null) speaks API $api; compose.yaml needs API $MIN_ENGINE_API (Engine 20.10) or later"
         exit 1
     fi
     if [[ -z "$compose" ]] || ! version_ge "$compose" "$MIN_COMPOSE"; then
