@@ -31,6 +31,19 @@ from dmpc.problem import FormationProblem
 from dmpc.scenarios import Scenario
 
 
+def in_batches(items: Sequence, key: Callable, size: int) -> list[list]:
+    """Returns the items in batches of at most `size` that share key(item), in the order given, each group cut into
+    equal parts (120 items of one key in batches of 100 are 60 + 60, not 100 + 20, so the workers finish together)."""
+    groups: dict = {}
+    for item in items:
+        groups.setdefault(key(item), []).append(item)
+    out = []
+    for group in groups.values():
+        step = math.ceil(len(group) / math.ceil(len(group) / size))
+        out += [group[k : k + step] for k in range(0, len(group), step)]
+    return out
+
+
 class _Team:
     """S scenarios of N agents: views (S, N, N, H, 2) [scenario, holder, block] and plants."""
 

@@ -446,14 +446,6 @@ def side_door_phase(compose: Compose, secrets_dir: Path) -> dict:
     import zenoh
 
     from schemas import keys
-    from services.settings import load_zenoh_config
-
-    router_port = compose("port", "router", "7447").strip().rsplit(":", 1)[-1]
-
-    def session(identity: str):
-        conf = load_zenoh_config(secrets_dir / "clients" / f"{identity}.json5")
-        conf.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{router_port}"]))
-        return zenoh.open(conf)
 
     probes, controls = [], []
     targets = []
@@ -468,7 +460,8 @@ def side_door_phase(compose: Compose, secrets_dir: Path) -> dict:
         host_port = compose("port", *published.split(), check=False).strip().rsplit(":", 1)[-1]
         if host_port:
             targets.append(("host", "", "127.0.0.1", int(host_port)))
-    with session("codec-trainer") as watcher, session("simulator") as control:
+    with (zenoh.open(identity_config(compose, secrets_dir, "codec-trainer")) as watcher,
+          zenoh.open(identity_config(compose, secrets_dir, "simulator")) as control):
         def seen(sample):  # the swarm is idle, but only the probe's and the control's payloads count
             payload = sample.payload.to_bytes()
             if payload.startswith(b"dmpc-e2e-side-door"):
@@ -499,22 +492,31 @@ def side_door_phase(compose: Compose, secrets_dir: Path) -> dict:
     return {"ports": ports, "received": len(probes), "control_received": len(controls)}
 
 
+def identity_config(compose: Compose, secrets_dir: Path, identity: str):
+    """Returns the Zenoh client config of one identity of the swarm's credentials, connecting to the compose router's
+    published port from this machine."""
+    from services.settings import load_zenoh_config
+
+    port = compose("port", "router", "7447").strip().rsplit(":", 1)[-1]
+    conf = load_zenoh_config(secrets_dir / "clients" / f"{identity}.json5")
+    conf.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
+    return conf
+
+
 def router_refuses(compose: Compose, secrets_dir: Path) -> list[str]:
     """Returns the kinds of client the compose router (its published port) refused; raises E2EError if one got in."""
     import zenoh
 
-    from services.settings import client_config, load_zenoh_config
+    from services.settings import client_config
 
     port = compose("port", "router", "7447").strip().rsplit(":", 1)[-1]
-    no_cert = load_zenoh_config(secrets_dir / "clients" / "agent-0.json5")
+    no_cert = identity_config(compose, secrets_dir, "agent-0")
     no_cert.insert_json5("transport/link/tls/enable_mtls", "false")
-    wrong_password = load_zenoh_config(secrets_dir / "clients" / "agent-0.json5")
+    wrong_password = identity_config(compose, secrets_dir, "agent-0")
     wrong_password.insert_json5("transport/auth/usrpwd/password", '"guessed"')
     refused = []
     for what, conf in (("plain TCP", client_config(f"tcp/127.0.0.1:{port}")), ("TLS without a certificate", no_cert),
                        ("a wrong password", wrong_password)):
-        if what != "plain TCP":
-            conf.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{port}"]))
         try:
             zenoh.open(conf).close()
         except zenoh.ZError:

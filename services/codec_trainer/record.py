@@ -51,11 +51,10 @@ def record_batch(tasks: list[tuple[int, int, float, int]]) -> list[tuple[int, in
 
 
 def batches(jobs: list[tuple[int, int, float, int]], size: int = BATCH_SCENARIOS) -> list[list[tuple[int, int, float, int]]]:
-    """Returns the jobs in batches of at most `size` that share H, T_end and p_bar, in the order given."""
-    groups: dict[tuple, list] = {}
-    for job in jobs:
-        groups.setdefault(job[1:], []).append(job)
-    return [group[k : k + size] for group in groups.values() for k in range(0, len(group), size)]
+    """Returns the jobs in batches of at most `size` that share H, T_end and p_bar (dmpc.batch.in_batches)."""
+    from dmpc.batch import in_batches
+
+    return in_batches(jobs, lambda job: job[1:], size)
 
 
 def tasks(config: RecordConfig) -> list[tuple[int, int, float, int]]:

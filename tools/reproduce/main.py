@@ -197,15 +197,9 @@ def _cost(batch: list[Job]) -> float:
 
 def batches(jobs: list[Job], size: int = BATCH_SCENARIOS) -> list[list[Job]]:
     """Returns the jobs in batches of at most `size` that differ only in the seed, costliest first."""
-    groups: dict[tuple, list[Job]] = {}
-    for job in jobs:
-        groups.setdefault(_batch_key(job), []).append(job)
-    out = []
-    for group in groups.values():
-        parts = math.ceil(len(group) / size)
-        step = math.ceil(len(group) / parts)  # equal parts: 120 runs are 60 + 60, not 100 + 20
-        out += [group[k : k + step] for k in range(0, len(group), step)]
-    return sorted(out, key=lambda b: -_cost(b))
+    from dmpc.batch import in_batches
+
+    return sorted(in_batches(jobs, _batch_key, size), key=lambda b: -_cost(b))
 
 
 def run_batch(jobs: list[Job]) -> list[dict]:
@@ -227,8 +221,13 @@ def run_batch(jobs: list[Job]) -> list[dict]:
 def read_records(log: Path) -> list[dict]:
     """Returns the records of a JSON-lines file (none if there is no file), without a line cut by a crash or any
     other line that is not a JSON object."""
+    return parse_records(log.read_text(errors="replace") if log.exists() else "")
+
+
+def parse_records(text: str) -> list[dict]:
+    """Returns the records of a JSON-lines text, as read_records does."""
     records = []
-    for line in (log.read_text(errors="replace") if log.exists() else "").splitlines():
+    for line in text.splitlines():
         try:
             record = json.loads(line)
         except (ValueError, RecursionError):  # cut or garbled (JSONDecodeError), or nested too deep
@@ -242,7 +241,7 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
     """Returns the records of all jobs, running only those not in `log` yet (resumable)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     text = log.read_text(errors="replace") if log.exists() else ""
-    done = {Job.from_record(rec).key: rec for rec in read_records(log)}
+    done = {Job.from_record(rec).key: rec for rec in parse_records(text)}
     todo = [j for j in jobs if j.key not in done]
     progress = Progress(label, enabled=sys.stderr.isatty(), log_every_s=60.0)  # a bar, or a line a minute in a log
     started = time.time()
