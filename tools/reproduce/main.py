@@ -28,6 +28,7 @@ from dmpc.onnx_codec import SCALED_SUFFIX
 from services.environment import configure_core
 from services.errors import UsageError
 from services.runs import Progress
+from tools.reproduce.figures import cdf_figure, channel_figure, value_figure
 
 ROOT = Path(__file__).resolve().parents[2]
 EXPERIMENTS = ("table-h20", "table-horizons", "cdf-y", "table-channel")
@@ -366,110 +367,6 @@ def _save(fig, path: Path) -> None:
         print(f"reproduce: {path.name}: {defect}", file=sys.stderr)
     fig.savefig(path, dpi=110)
     _pyplot().close(fig)
-
-
-def channel_figure(rows: list[list]):
-    """Returns the table-channel figure: info received per configuration, ours as bars, the paper's as marks."""
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
-    from tools.reproduce.figures import codec_style
-
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(max(9, 0.75 * len(rows)), 4.8), layout="constrained")
-    ax.bar(range(len(rows)), [float(r[6]) for r in rows], color=[codec_style(r[0])["color"] for r in rows])
-    ax.scatter(range(len(rows)), [float(r[7]) if r[7] != "" else np.nan for r in rows], color="k", marker="_", s=300)
-    ax.set_xticks(range(len(rows)), [r[0] for r in rows], fontsize=7)  # the codec under its bar, the case below
-    cases = {}
-    for k, r in enumerate(rows):
-        cases.setdefault((r[1], r[2], r[3]), []).append(k)
-    for (n, h, p), ks in cases.items():
-        ax.annotate(f"N={n}, H={h}, p_bar={p}", (np.mean(ks), 0), xytext=(0, -20), textcoords="offset points",
-                    xycoords=("data", "axes fraction"), ha="center", va="top", fontsize=8)
-        if ks[0]:
-            ax.axvline(ks[0] - 0.5, color="gray", lw=0.6, alpha=0.6)
-    ax.set_ylabel("info received in %")
-    ax.set_ylim(0, 135)  # room above 100 % for the legend
-    codecs = list(dict.fromkeys(r[0] for r in rows))
-    handles = [Patch(color=codec_style(c)["color"], label=c) for c in codecs]
-    handles.append(Line2D([], [], color="k", marker="_", ls="", markersize=14, label="paper (Pis, Wi-Fi)"))
-    ax.legend(handles=handles, loc="upper center", ncol=min(len(handles), 5), fontsize=7, frameon=False)
-    return fig
-
-
-def cdf_figure(by_codec: dict[tuple[str, int], list[float]]):
-    """Returns the cdf-y figure: H = 20 for every codec (left), the variable-horizon codecs at the other H (the paper's
-    codecs in the middle, their scale-equivariant variants right, when there are records of them), a codec's colour
-    in every panel and a line style per H."""
-    from matplotlib.lines import Line2D
-
-    from tools.reproduce.figures import codec_style
-
-    plt = _pyplot()
-    other = {(c, h): ys for (c, h), ys in by_codec.items() if h != 20 and c in VARIABLE_H}
-    families = [("variable-horizon codecs, other H", PAPER_VARIABLE_H)]
-    if any(c.endswith(SCALED_SUFFIX) for c, _ in other):
-        families.append(("their scale-equivariant variants, other H", VARIABLE_H[len(PAPER_VARIABLE_H):]))
-    fig, axes = plt.subplots(1, 1 + len(families), figsize=(6 * (1 + len(families)), 4.8))
-    other_h = sorted({h for _, h in other})
-    styles = ["-", "--", "-.", ":", (0, (5, 1)), (0, (1, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (8, 2, 1, 2))]
-    for (c, h), ys in sorted(by_codec.items()):
-        if h == 20:
-            ys = np.sort(ys)
-            axes[0].step(ys, np.arange(1, len(ys) + 1) / len(ys), where="post", label=c, **codec_style(c))
-    for ax, (title, names) in zip(axes[1:], families, strict=True):
-        for (c, h), ys in sorted(other.items()):
-            if c in names:
-                ys = np.sort(ys)
-                ax.step(ys, np.arange(1, len(ys) + 1) / len(ys), where="post", color=codec_style(c)["color"],
-                        linestyle=styles[other_h.index(h) % len(styles)], lw=1.1)
-        handles = [Line2D([], [], color=codec_style(c)["color"], label=c) for c in names if any(k[0] == c for k in other)]
-        if handles:
-            handles += [Line2D([], [], color="gray", linestyle=styles[i % len(styles)], label=f"H={h}")
-                        for i, h in enumerate(other_h)]
-            ax.legend(handles=handles, loc="upper left", ncol=4, fontsize=6, frameon=False)
-        ax.set_title(title)
-    axes[0].set_title("H = 20, every codec")
-    for ax in axes:
-        ax.set_xscale("log")
-        ax.set_xlabel("y-error at 300 s in m")
-        ax.set_ylabel("empirical CDF")
-        ax.set_ylim(0, 1.45)  # room above the curves for the legend
-    if axes[0].get_legend_handles_labels()[0]:
-        axes[0].legend(loc="upper left", ncol=4, fontsize=6, frameon=False)
-    fig.tight_layout()
-    return fig
-
-
-def value_figure(name: str, rows: list[list]):
-    """Returns the figure of a value-function table: the mean final value per codec over N (table-h20) or over H
-    (table-horizons, with the paper's as a thin dashed line of the same colour)."""
-    from tools.reproduce.figures import codec_style
-
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 5.2), layout="constrained")
-    xs = sorted({r[2] for r in rows if r[2] != "all"}) if name == "table-h20" else sorted({r[1] for r in rows})
-    lows = []
-    for c in sorted({r[0] for r in rows}):
-        style = codec_style(c)
-        if name == "table-h20":
-            ys = [next((r[4] for r in rows if r[0] == c and r[2] == x), np.nan) for x in xs]
-        else:  # the mean over all N at each H, and the paper's as a dashed line
-            ys = [next((r[4] for r in rows if r[0] == c and r[1] == x and r[2] == "all"), np.nan) for x in xs]
-            paper = [(PAPER_HORIZONS.get((c, x)) or (np.nan,))[0] for x in xs]
-            paper = [1e-16 if v is None else v for v in paper]
-            ax.semilogy(xs, paper, ls=":", lw=1, color=style["color"], alpha=0.8)
-        ys = np.maximum(np.asarray(ys, float), 1e-30)
-        lows.append(np.nanmin(ys) if np.isfinite(ys).any() else 1.0)
-        ax.semilogy(xs, ys, marker="o", label=c, **style)
-    if name == "table-horizons":
-        ax.plot([], [], ls=":", color="gray", label="paper")
-    ax.set_xticks(xs)
-    ax.set_xlabel("N" if name == "table-h20" else "H")
-    ax.set_ylabel("mean value function at T_end")
-    fig.legend(loc="outside lower center", ncol=6, fontsize=8, frameon=False)  # below the axes: the lines keep theirs
-    ax.grid(True, which="major", alpha=0.3)
-    return fig
 
 
 def report(name: str, records: list[dict], out_dir: Path) -> str:

@@ -5,8 +5,9 @@
 
 `figures` runs the few closed loops the paper's figures of single runs need (FIGURE_RUNS, kept in
 results/figures/ so a rerun only redraws), draws them (tools.reproduce.figures) into docs/figures/paper/
-with the mean value over H, redraws the table figures from the tables in docs/RESULTS.md, and puts every
-figure into docs/RESULTS.md beside the table it belongs to (`all` does the same from its records).
+with the mean value over H, redraws the table figures from the tables in docs/RESULTS.md (cdf-y's from
+its records), and puts every figure into docs/RESULTS.md beside the table it belongs to (`all` does the
+same from its records). Captions take their numbers of repetitions from FIGURE_RUNS.
 
 The findings are computed from the records (so they change when the numbers do); the discussion of
 why we differ states what is known about our set-up (training scale, solver, channel model) and
@@ -433,10 +434,60 @@ def _embedded(name: str, agents: int, horizon: int, iterations: int, repetitions
 FIGURE_RUNS = (
     FigureRuns("example-n2-h20", PAPER_CODECS, 2, 20, 3, T_END_S[2]),
     _embedded("parking-n4-p27", 4, 20, 27, 3),
-    _embedded("n8-h20-p3", 8, 20, 3, 1),  # the paper did not repeat p_bar = 3: "all variants work well"
+    _embedded("n8-h20-p3", 8, 20, 3, 3),  # as many as table-channel ran (the paper did not repeat p_bar = 3)
     _embedded("n8-h20-p12", 8, 20, 12, 3),
     _embedded("n8-h25-p10", 8, 25, 10, 3),
 )
+
+
+N8_H20 = ("n8-h20-p3", "n8-h20-p12")  # the two panels of value-n8-h20
+
+
+def _n8_title(runs: FigureRuns) -> str:
+    return f"N = {runs.agents}, H = {runs.horizon}, p_bar = {runs.iterations}, T_end = {runs.duration_s:.0f} s"
+
+
+def _paper_bounds() -> dict[str, list[int]]:
+    """Returns {codec: the H at which the paper's mean is "<1e-16"}."""
+    out: dict[str, list[int]] = {}
+    for (c, h), v in sorted(PAPER_HORIZONS.items(), key=lambda kv: kv[0][1]):
+        if v[0] is None:
+            out.setdefault(c, []).append(h)
+    return out
+
+
+def _repetitions(name: str) -> int:
+    return next(r.repetitions for r in FIGURE_RUNS if r.name == name)
+
+
+# Where docs/RESULTS.md shows the paper's figures of single runs: beside the table each belongs to. The numbers of
+# repetitions come from FIGURE_RUNS, so that a caption cannot say other than what was run.
+PAPER_FIGURES = {
+    "table-h20": [("example-n2-h20", "The paper's example task (its Fig. of two robots at H = 20): left, the paths "
+                   "with no reduction (arrows: orientation, spaced along the path, opacity growing with time), SHRED "
+                   "and LSTM+FFL; middle, robot 0's value function with every paper codec, each with its marker; "
+                   "right, on the same axis, each codec's value over the second half of the run (median and 10..90 "
+                   "%), where the variable-horizon codecs' floors, on top of each other over time, stand apart. Test "
+                   "task N = 2, seed 0, p_bar = 3, ideal channel, one run per codec.")],
+    "table-horizons": [("mean-cost-over-h", "The paper's figure of the mean value function at T_end over H, every "
+                        "codec (a codec trained for H = 20 only is one mark), ours over N = 2..4 from the table-h20 and "
+                        "table-horizons cells, the paper's dotted; the paper's `<1e-16` ("
+                        + "; ".join(f"{c} at H = {', '.join(str(h) for h in hs)}" for c, hs in _paper_bounds().items())
+                        + ") is an upper bound, drawn as a bar at 1e-16 with an arrow down.")],
+    "table-channel": [
+        ("parking-n4-p27", "The paper's four-robot parallel-parking figure: N = 4, H = 20, p_bar = 27 on the channel "
+         "model, the paths with no reduction (arrows), SHRED and LSTM+FFLH, and robot 0's value function; of "
+         f"{_repetitions('parking-n4-p27')} repetitions (channel seeds, on parking task 0) each codec's best, as the "
+         "paper depicts."),
+        ("value-n8-h20", "The paper's value functions of the two N = 8, H = 20 experiments (p_bar = 3 and 12) on "
+         "the channel model, parallel-parking task 0, each codec's best of "
+         + " and ".join(dict.fromkeys(f"{_repetitions(n)}" for n in N8_H20)) + " repetitions (channel seeds) at "
+         "each p_bar."),
+        ("n8-h25-p10", "The paper's H = 25, p_bar = 10 figure: robot 0's path with no reduction and LSTM+FFLH "
+         "(N = 8, parallel parking, channel model; the best repetition), and robot 0's value function in every "
+         f"repetition ({_repetitions('n8-h25-p10')} per codec)."),
+    ],
+}
 
 
 def _run_figure(task: tuple[FigureRuns, str]) -> list[paper.Trace]:
@@ -536,11 +587,19 @@ def _cells(records: list[dict]) -> list[tuple[str, int, int, int, float]]:
     return [(c, h, n, len(vs), float(np.mean(vs))) for (c, h, n), vs in sorted(groups.items())]
 
 
+def cdf_cells(records: list[dict]) -> dict[tuple[str, int], list[float]]:
+    """Returns {(codec, H): final y-errors} of cdf-y's records, as tools.reproduce.main.report draws them."""
+    by_codec: dict[tuple[str, int], list[float]] = {}
+    for r in records:
+        by_codec.setdefault((r["codec"], r["horizon"]), []).append(max(r["final_y_error"], 1e-16))
+    return by_codec
+
+
 def make_figures(out_root: Path, docs: Path, workers: int, records: dict[str, list[dict]] | None = None) -> list[Path]:
     """Returns the PNGs written: the paper's figures of single runs into docs/figures/paper/ (running what is not
     kept in out_root/figures/) and its mean value over H from the table-h20 and table-horizons cells. The cells come
     from `records` (`all` passes its experiments'); without them from the tables in `docs`, whose table figures
-    are then redrawn into docs/figures/results/ from the same tables (cdf-y's needs its runs, so it stays)."""
+    are then redrawn into docs/figures/results/ from the same tables (cdf-y's from its records in out_root)."""
     folder = docs.parent / "figures" / "paper"
     folder.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
@@ -557,45 +616,27 @@ def make_figures(out_root: Path, docs: Path, workers: int, records: dict[str, li
         rows = markdown_rows(docs.read_text(), TITLES[name]) if docs.exists() else []
         print(f"figures: {name} from its table in {docs} ({len(rows)} rows)", file=sys.stderr)
         if rows:
-            fig = reproduce.channel_figure(rows) if name == "table-channel" else reproduce.value_figure(name, rows)
+            fig = paper.channel_figure(rows) if name == "table-channel" else paper.value_figure(name, rows)
             save(fig, docs.parent / "figures" / "results" / f"{name}.png")
             cells += [tuple(r[:5]) for r in rows if name != "table-channel" and r[2] != "all"]
+    cdf = read_records(out_root / "cdf-y" / "runs.jsonl") if records is None else []
+    if cdf:
+        print(f"figures: cdf-y from its {len(cdf)} records in {out_root / 'cdf-y'}", file=sys.stderr)
+        save(paper.cdf_figure(cdf_cells(cdf)), docs.parent / "figures" / "results" / "cdf-y.png")
     means = paper.horizon_means(cells)
     theirs = {(c, 20): v[0] for c, v in PAPER_H20.items()}
-    theirs |= {k: 1e-16 if v[0] is None else v[0] for k, v in PAPER_HORIZONS.items()}  # "< 1e-16" drawn at 1e-16
+    theirs |= {k: v[0] for k, v in PAPER_HORIZONS.items()}  # None: the paper's "< 1e-16", drawn as an upper bound
     if means:
         save(paper.mean_cost_over_h_figure(means, theirs), folder / "mean-cost-over-h.png")
     traces = figure_traces(out_root / "figures", workers)
     save(paper.example_task_figure(traces["example-n2-h20"]), folder / "example-n2-h20.png")
     save(paper.parking_figure(traces["parking-n4-p27"], ", H = 20, p_bar = 27"), folder / "parking-n4-p27.png")
-    save(paper.value_panels_figure({"N = 8, H = 20, p_bar = 3, T_end = 800 s": traces["n8-h20-p3"],
-                                    "N = 8, H = 20, p_bar = 12, T_end = 200 s": traces["n8-h20-p12"]}),
+    save(paper.value_panels_figure({_n8_title(r): traces[r.name] for r in FIGURE_RUNS if r.name in N8_H20}),
          folder / "value-n8-h20.png")
     save(paper.one_robot_figure(traces["n8-h25-p10"], 0, ", H = 25, p_bar = 10"), folder / "n8-h25-p10.png")
     for path in written:
         print(f"figures: {os.path.relpath(path, ROOT) if path.is_relative_to(ROOT) else path}", file=sys.stderr)
     return written
-
-
-# Where docs/RESULTS.md shows the paper's figures of single runs: beside the table each belongs to.
-PAPER_FIGURES = {
-    "table-h20": [("example-n2-h20", "The paper's example task (its Fig. of two robots at H = 20): the paths with no "
-                   "reduction (arrows: orientation, opacity growing with time), SHRED and LSTM+FFL; right, robot 0's "
-                   "value function with every paper codec. Test task N = 2, seed 0, p_bar = 3, ideal channel.")],
-    "table-horizons": [("mean-cost-over-h", "The paper's figure of the mean value function at T_end over H, every "
-                        "codec (a codec trained for H = 20 only is one mark), ours over N = 2..4 from the table-h20 and "
-                        "table-horizons cells, the paper's dotted (its `<1e-16` drawn at 1e-16).")],
-    "table-channel": [
-        ("parking-n4-p27", "The paper's four-robot parallel-parking figure: N = 4, H = 20, p_bar = 27 on the channel "
-         "model, the paths with no reduction (arrows), SHRED and LSTM+FFLH, and robot 0's value function; of 3 "
-         "repetitions (channel seeds) each codec's best, as the paper depicts."),
-        ("value-n8-h20", "The paper's value functions of the two N = 8, H = 20 experiments (p_bar = 3 and 12) on "
-         "the channel model, parallel-parking task, each codec's best of its repetitions (1 at p_bar = 3, 3 at 12)."),
-        ("n8-h25-p10", "The paper's H = 25, p_bar = 10 figure: robot 0's path with no reduction and LSTM+FFLH "
-         "(N = 8, parallel parking, channel model; the best repetition), and robot 0's value function in every "
-         "repetition (3 per codec)."),
-    ],
-}
 
 
 def _paper_figures(name: str, docs: Path) -> list[str]:

@@ -1,0 +1,339 @@
+"""The codec trainer's commands: `dmpc train ...`, `dmpc codecs`, `dmpc codec-server`.
+
+    dmpc train build --quick --out build/models-quick     # record, train, export, parity: about a minute
+    dmpc train build --out models                         # the shipped codecs (about an hour on 2 cores)
+    dmpc train export --out models                        # re-export ONNX from the last build's checkpoints
+    dmpc train weights --models models                    # weights.npz of shipped SHRED and AE, read from their ONNX
+    dmpc codecs --json                                    # what is installed
+    dmpc codec-server --swarm lab --listen tcp/0.0.0.0:7448
+
+Bad input prints one line on stderr and returns 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+
+from services.codec_trainer.config import PAPER, SCALED_SUFFIX, BuildConfig, RecordConfig, TrainConfig, paper_scale_config
+from services.environment import configure_core
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line instead of argparse's usage + exit
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+def _train_one(job: tuple) -> dict:
+    from services.codec_trainer.record import load, load_seeds
+    from services.codec_trainer.train import train_codec
+
+    name, data_path, box_upper, train_config, work = job
+    plans, fp, settings = load(Path(data_path))
+    seeds = load_seeds(Path(data_path)) if train_config.stitch_to else None  # only stitching reads them
+    return train_codec(name, plans, fp, box_upper, train_config, Path(work), seeds, int(settings.get("iterations", 3)) + 1)
+
+
+def _recording(config: BuildConfig) -> Path:
+    from services.codec_trainer.record import record
+
+    path = config.work / "plans.npz"
+    meta = config.work / "plans.json"
+    if path.exists() and meta.exists() and json.loads(meta.read_text()).get("settings") == config.record.settings():
+        print(f"record: reusing {path}", file=sys.stderr)
+        return path
+    info = record(config.record, path)
+    meta.write_text(json.dumps({"settings": config.record.settings(), **info}, indent=2))
+    return path
+
+
+def build(config: BuildConfig) -> dict:
+    """Returns {codec: manifest} after recording, training, exporting and parity-checking every codec."""
+    from services.codec_trainer.record import load
+
+    started = time.perf_counter()
+    config.work.mkdir(parents=True, exist_ok=True)
+    data_path = _recording(config)
+    plans, fp, _ = load(data_path)
+    box_upper = [1.0, 1.0]  # the default input box; learned codecs see plans / box (dmpc.codec.normalise)
+    todo = []
+    for name in config.train.codecs:
+        done = config.work / "checkpoints" / f"{name}.json"
+        record = json.loads(done.read_text()) if done.exists() else {}
+        unfinished = (record.get("training", {}).get("stopped") == "time_box"
+                      and (config.work / "checkpoints" / f"{name}.partial.pt").exists())
+        if record.get("data_fingerprint") == fp and not config.quick and not unfinished:
+            print(f"{name}: reusing checkpoint {done}", file=sys.stderr)
+            continue
+        if unfinished:  # its last sitting hit the time box: go on after its last epoch
+            print(f"{name}: resuming its training (stopped by the time box after {record['training']['epochs']} "
+                  "epochs)", file=sys.stderr)
+        todo.append((name, str(data_path), box_upper, config.train, str(config.work)))
+    # The slow LSTM-decoded codecs first, so the two workers finish together.
+    todo.sort(key=lambda j: j[0].removesuffix(SCALED_SUFFIX) in ("shred", "ae"))
+    if todo:
+        with multiprocessing.get_context("spawn").Pool(min(config.train.workers, len(todo)), initializer=configure_core) as pool:
+            for rec in pool.imap_unordered(_train_one, todo):
+                print(f"train: {rec['arch']['name']} finished ({rec['validation_loss']:.3e})", file=sys.stderr, flush=True)
+    manifests = export_all(config, plans, fp, box_upper)
+    print(f"build: done in {time.perf_counter() - started:.0f} s -> {config.out}", file=sys.stderr)
+    return manifests
+
+
+def scaled(config: BuildConfig, training: dict | None = None) -> dict:
+    """Returns what this build scaled down from the paper (stored in every manifest). `training` is a codec's
+    training record: its own time boxes and epochs win over the config's, so that `dmpc train export` with other
+    flags than the build's records what the build did."""
+    r, t, done = config.record, config.train, training or {}
+    return {"paper": PAPER, "quick": config.quick, "recording": r.settings(),
+            "samples_main": t.samples_main, "samples_per_extra_horizon": t.samples_per_extra_horizon,
+            "search": {"trials": t.trials, "trial_epochs": done.get("trial_epochs", t.trial_epochs),
+                       "search_samples": t.search_samples, "seconds": done.get("search_seconds", t.search_seconds)},
+            "final": {"max_epochs": done.get("max_epochs", t.max_epochs), "patience": t.patience,
+                      "seconds": done.get("train_seconds", t.train_seconds)}}
+
+
+def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]) -> dict:
+    """Returns {codec: manifest} exported from <work>/checkpoints into config.out, plus pca10."""
+    import torch
+
+    from services.codec_trainer.export import export, export_pca
+    from services.codec_trainer.models import Arch, Codec
+    from services.codec_trainer.train import codec_data, held_out
+
+    manifests = {}
+    for name in config.train.codecs:
+        ck = config.work / "checkpoints"
+        if not (ck / f"{name}.json").exists():
+            print(f"export: {name} has no checkpoint, skipped", file=sys.stderr)
+            continue
+        rec = json.loads((ck / f"{name}.json").read_text())
+        model = Codec(Arch(**rec["arch"]))
+        model.load_state_dict(torch.load(ck / f"{name}.pt", weights_only=True))
+        rec["training"] = {**rec["training"], "scaled": scaled(config, rec["training"])}
+        try:
+            m = export(model, config.out / name, rec, held_out(name, plans, box_upper, config.train),
+                       config.train.max_horizon, config.train.min_horizon, config.train.long_horizon)
+        except RuntimeError as err:  # a parity failure: report it, keep the other codecs
+            print(f"export: {name} FAILED: {err}", file=sys.stderr)
+            continue
+        print(f"export: {name} val {m['validation_loss']:.3e} parity {m['parity']['scaled']:.1e} "
+              f"(abs latent {m['parity']['latent_max_abs']:.1e}, plan {m['parity']['plan_max_abs']:.1e})", file=sys.stderr)
+        manifests[name] = m
+    data = codec_data("shred", plans, box_upper, config.train)
+    m = export_pca(data.train[20], config.out / "pca10",
+                   {"box_upper": box_upper, "data_fingerprint": fp, "val_plans": data.val[20].astype(np.float64)})
+    print(f"export: pca10 val {m['validation_loss']:.3e}", file=sys.stderr)
+    manifests["pca10"] = m
+    return manifests
+
+
+def _build_config(args) -> BuildConfig:
+    out, work = Path(args.out), Path(args.work) if args.work else None
+    if args.quick and args.paper_scale:
+        raise _UsageError("dmpc train: --quick and --paper-scale exclude each other")
+    if args.quick:
+        config = BuildConfig.quick_config(out, work or Path("build/codec_trainer-quick"))
+    elif args.paper_scale:
+        config = paper_scale_config(out, work or Path("build/codec_trainer-paper"))
+    else:
+        config = BuildConfig(out=out, work=work or Path("build/codec_trainer"))
+    changes: dict = {}
+    if args.codecs:
+        changes["codecs"] = tuple(args.codecs.split(","))
+    for flag in ("max_horizon", "long_horizon", "search_seconds", "train_seconds", "trials", "arch_from", "stitch_to",
+                 "paper_settings"):
+        if getattr(args, flag, None) is not None:
+            changes[flag] = getattr(args, flag)
+    if changes:
+        config = config.model_copy(update={"train": TrainConfig(**{**config.train.model_dump(), **changes})})
+    return config
+
+
+def _ints(text: str, flag: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise _UsageError(f"dmpc train: {flag} {text!r}: expected comma-separated integers") from None
+
+
+def train_parser() -> argparse.ArgumentParser:
+    """Returns the parser of `dmpc train build|export|weights|record`."""
+    p = _Parser(allow_abbrev=False, prog="dmpc train", description="record data, train and export codecs")
+    sub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
+    for action, text in (("build", "the whole pipeline"), ("export", "re-export ONNX from checkpoints")):
+        s = sub.add_parser(action, allow_abbrev=False, help=text)
+        s.add_argument("--out", default="models", help="folder for the bundles")
+        s.add_argument("--work", default=None, help="recording, checkpoints, optuna (default build/codec_trainer[-quick])")
+        s.add_argument("--quick", action="store_true", help="the CI variant: a few scenarios and epochs")
+        s.add_argument("--paper-scale", action="store_true", help="the paper's 2000 + 5 x 200 scenarios, every sequence, "
+                       "up to 200 epochs in resumable sittings of --train-seconds (default 3600; work "
+                       "build/codec_trainer-paper)")
+        s.add_argument("--codecs", default=None, help="comma-separated subset of the learned codecs "
+                       "(the paper's six and their scaled variants, e.g. shred-s)")
+        s.add_argument("--max-horizon", type=int, default=None, help="unroll the LSTM decoders to this H (default 25)")
+        s.add_argument("--long-horizon", type=int, default=None,
+                       help="add a second LSTM decoder for H up to this (default 30; 0: none)")
+        s.add_argument("--stitch-to", type=int, default=None, help="variable-horizon codecs also train on stitched "
+                       "sequences up to this H (two plans of one scenario, k steps apart; default 0: none)")
+        s.add_argument("--search-seconds", type=float, default=None, help="Optuna time box per codec")
+        s.add_argument("--train-seconds", type=float, default=None, help="final training time box per codec")
+        s.add_argument("--trials", type=int, default=None, help="Optuna trials per codec at most")
+        s.add_argument("--paper-settings", action="store_true", default=None,
+                       help="the paper's Table settings for each paper codec (layers, activation, sizes, batch; "
+                            "lr 1e-3) instead of an Optuna search; the manifest says what the paper leaves open")
+        s.add_argument("--arch-from", type=Path, default=None,
+                       help="models folder: each <name>-s takes the settings of <name>'s bundle there (no search)")
+        s.add_argument("--signing-key", type=Path, default=None,
+                       help="codec-signing.key of `dmpc secure init`: sign every exported bundle (manifest.sig)")
+    w = sub.add_parser("weights", allow_abbrev=False,
+                       help="write weights.npz (a live version's warm start) read back from the ONNX graphs")
+    w.add_argument("--models", type=Path, default=Path("models"), help="folder of codec bundles (default models)")
+    w.add_argument("--codecs", default="shred,ae", help="comma-separated; only SHRED and AE can be recovered")
+    r = sub.add_parser("record", allow_abbrev=False, help="only record the training data (or, with --horizons, a set of longer "
+                       "horizons to test generalisation on: `evaluate --val-mse --plans`)")
+    r.add_argument("--scenarios", type=int, default=RecordConfig().scenarios_main, help="H = 20 scenarios")
+    r.add_argument("--extra", type=int, default=RecordConfig().scenarios_per_extra_horizon,
+                   help="scenarios per extra horizon (a random subset of the H = 20 ones)")
+    r.add_argument("--horizons", default=None, help="comma-separated extra horizons (default 21..25)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the extra horizons' subset")
+    r.add_argument("--workers", type=int, default=RecordConfig().workers, help="processes")
+    r.add_argument("--out", default="build/codec_trainer/plans.npz")
+    r.add_argument("--paper-scale", action="store_true", help="the recording of `build --paper-scale` (2000 + 5 x 200 "
+                   "scenarios, to build/codec_trainer-paper/plans.npz; resumable), the other flags ignored")
+    return p
+
+
+def train_cli(argv: list[str]) -> int:
+    """Returns the exit code of `dmpc train build|export|weights|record`."""
+    try:
+        args = train_parser().parse_args(argv)
+        if args.action == "weights":
+            return _weights(args.models, args.codecs.split(","))
+        if args.action == "record" and args.paper_scale:
+            _recording(paper_scale_config(Path("build/models-paper"), Path("build/codec_trainer-paper")))
+            return 0
+        if args.action == "record":
+            from services.codec_trainer.record import record
+
+            horizons = {} if args.horizons is None else {"extra_horizons": _ints(args.horizons, "--horizons")}
+            record(RecordConfig(scenarios_main=args.scenarios, scenarios_per_extra_horizon=args.extra, seed=args.seed,
+                                workers=args.workers, **horizons), Path(args.out))
+            return 0
+        config = _build_config(args)
+        if args.signing_key is not None and not args.signing_key.is_file():
+            raise _UsageError(f"dmpc train: --signing-key {args.signing_key}: no such file")
+    except ValidationError as err:
+        first = err.errors()[0]
+        print(f"dmpc train: {'.'.join(map(str, first['loc'])) or 'settings'}: {first['msg']}", file=sys.stderr)
+        return 2
+    except (_UsageError, ValueError) as err:
+        print(str(err).splitlines()[0], file=sys.stderr)
+        return 2
+    if args.action == "build":
+        build(config)
+    else:
+        from services.codec_trainer.record import load
+
+        path = config.work / "plans.npz"
+        if not path.exists():
+            print(f"dmpc train export: no recording at {path}; run `dmpc train build` first", file=sys.stderr)
+            return 2
+        plans, fp, _ = load(path)
+        export_all(config, plans, fp, [1.0, 1.0])
+    if args.signing_key is not None:
+        from schemas.codec import sign_bundles
+
+        signed = sign_bundles(config.out, args.signing_key.read_bytes())
+        print(f"dmpc train: signed {', '.join(signed)} in {config.out}", file=sys.stderr)
+    return 0
+
+
+def _weights(models: Path, names: list[str]) -> int:
+    from dmpc.onnx_codec import CodecError
+    from services.codec_trainer.recover import recover_into
+
+    failed = 0
+    for name in names:
+        try:
+            manifest = recover_into(models / name)
+        except (CodecError, OSError, ValueError) as err:
+            print(f"dmpc train weights: {name}: {str(err).splitlines()[0]}", file=sys.stderr)
+            failed += 1
+            continue
+        print(f"dmpc train weights: {models / name / 'weights.npz'} "
+              f"({manifest['files']['weights.npz']['bytes']} bytes; exports to the shipped graphs bit for bit)",
+              file=sys.stderr)
+    return 2 if failed else 0
+
+
+def codecs_parser() -> argparse.ArgumentParser:
+    """Returns the parser of `dmpc codecs`."""
+    p = _Parser(allow_abbrev=False, prog="dmpc codecs", description="list installed codecs")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
+    p.add_argument("--versions", default=None, help="folder of uploaded versions, as the codec server's --versions")
+    return p
+
+
+def codecs_cli(argv: list[str]) -> int:
+    """Returns the exit code of `dmpc codecs [--json] [--models DIR]`: lists every codec and its state."""
+    try:
+        args = codecs_parser().parse_args(argv)
+    except _UsageError as err:
+        print(str(err), file=sys.stderr)
+        return 2
+    from dmpc.codec import CodecError, codec_names, make_codec
+    from dmpc.onnx_codec import default_models_dir
+    from schemas.codec import BundleError
+    from services.codec_server.store import CodecStore
+
+    try:
+        store = CodecStore(args.models or default_models_dir(), args.versions)
+    except (BundleError, ValueError, OSError) as err:
+        print(f"dmpc codecs: {err}", file=sys.stderr)
+        return 2
+    rows = []
+    for name in codec_names():
+        row: dict = {"name": name, "versions": store.versions(name) or [1], "latest": store.latest(name) or 1}
+        try:
+            codec = make_codec(name, models_dir=Path(args.models) if args.models else None)
+            ok = [k for k in range(1, 129) if codec.supports(k)]
+            h = 20 if 20 in ok else ok[0]
+            row.update(status="ok", latent_size_h20=codec.latent_size(h), latent_dtype=codec.latent_dtype.str,
+                       wire_bytes_h20=codec.latent_size(h) * codec.latent_dtype.itemsize, horizons=[ok[0], ok[-1]])
+            manifest = getattr(codec, "manifest", None)
+            if manifest:
+                row["validation_loss"] = manifest.get("validation_loss")
+        except CodecError as err:
+            row.update(status="unavailable", error=str(err))
+        rows.append(row)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            if r["status"] == "ok":
+                lo, hi = r["horizons"]
+                val = f" val MSE {r['validation_loss']:.2e}" if r.get("validation_loss") is not None else ""
+                versions = ",".join(map(str, r["versions"]))
+                print(f"{r['name']:12s} latent {r['latent_size_h20']:3d} x {r['latent_dtype']} = {r['wire_bytes_h20']:4d} B"
+                      f" at H=20, H {lo}..{hi}{val}, versions {versions}")
+            else:
+                print(f"{r['name']:12s} unavailable: {r['error']}")
+    return 0
+
+
+if __name__ == "__main__":
+    configure_core()
+    raise SystemExit(train_cli(sys.argv[1:]))
