@@ -49,13 +49,25 @@ class SolverConfig:
 
 # -- linear algebra on stacks of K members (one agent: K = 1) ------------------------------------
 
-try:  # numpy's own gufunc: a failed member comes back as NaN instead of failing the whole stack
+try:  # numpy's own gufuncs, the LAPACK calls of np.linalg without its checks (10 to 20 us a call): a failed member
+    # comes back as NaN instead of failing the whole stack
     from numpy.linalg import _umath_linalg
 
     def _cholesky_or_nan(a: np.ndarray) -> np.ndarray:
         with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
             return _umath_linalg.cholesky_lo(a, signature="d->d")
-except ImportError:  # pragma: no cover - a numpy without it: one call per member
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """np.linalg.solve of stacks a (G, m, m), b (G, m, 1); a singular member gives NaN."""
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+            return _umath_linalg.solve(a, b, signature="dd->d")
+
+    def _eigvalsh(a: np.ndarray) -> np.ndarray:
+        """np.linalg.eigvalsh of a stack (G, m, m), ascending."""
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+            return _umath_linalg.eigvalsh_lo(a, signature="d->d")
+except ImportError:  # pragma: no cover - a numpy without it: np.linalg, one Cholesky call per member
+    _solve, _eigvalsh = np.linalg.solve, np.linalg.eigvalsh
 
     def _cholesky_or_nan(a: np.ndarray) -> np.ndarray:
         out = np.full_like(a, np.nan)
@@ -80,56 +92,49 @@ def _failed(chol: np.ndarray) -> np.ndarray:
 
 def positive_definite(hess: np.ndarray, floor: float = 1e-10, margin: float = 0.0) -> np.ndarray:
     """Returns the Cholesky factors (G, m, m) of each hess (G, m, m) + tau I: tau = 0 if the member is positive
-    definite, else tau = (1 + margin) |lambda_min| + floor max|H_ii|.
+    definite, else tau = (1 + margin) |lambda_min| + floor max|H_ii| (see `shifted_cholesky`)."""
+    return shifted_cholesky(hess, floor, margin)[0]
+
+
+def shifted_cholesky(hess: np.ndarray, floor: float = 1e-10, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (Cholesky factors (G, m, m), shifts tau (G,)) of each hess (G, m, m) + tau I, positive definite.
 
     Far from the goal the own-block Hessian is often strongly indefinite. One eigvalsh (about 60 us
     at 2H = 40) replaces the ten to twenty trial factorisations of a growing shift. The nearly
     singular result can give a Newton step that no backtracking accepts; `own_steps` then falls back
     to the gradient. docs/CONVERGENCE.md compares this with a larger margin.
     """
-    if len(hess) == 1:  # one agent: the same LAPACK calls without the stack's bookkeeping (tests compare)
-        return _positive_definite_one(hess[0], floor, margin)[None]
     diag = hess.diagonal(0, 1, 2)
     top = np.abs(diag).max(axis=1)
     scale = np.where(top > 1.0, top, 1.0)  # max(1.0, top), NaN handled like Python's max
-    first = diag.min(axis=1) > 0
-    chol = None  # None: nobody factored yet (the usual case for own-block Hessians, see below)
-    if first.all():
-        chol = _cholesky_or_nan(hess)
-    elif first.any():
-        chol = np.full_like(hess, np.nan)
-        chol[first] = _cholesky_or_nan(hess[first])
-    shift = np.flatnonzero(~first) if chol is None else np.flatnonzero(_failed(chol))
-    if not shift.size:
-        return chol
+    tau = np.zeros(len(hess))
+    chol = _cholesky_or_nan(hess)  # fails, cheaply, where a diagonal entry is not positive
+    todo = np.flatnonzero(_failed(chol))
+    if not todo.size:
+        return chol, tau
     eye = _eye(hess.shape[1])
     # Singular but not indefinite, the usual case: the last input enters J only through its own input
     # cost, so its row is exactly 0 once it is 0. The floor alone is what eigvalsh would give.
-    semi = shift[diag[shift].min(axis=1) >= 0]
+    semi = todo[diag[todo].min(axis=1) >= 0]
     if semi.size:
-        got = _cholesky_or_nan(hess[semi] + (floor * scale[semi])[:, None, None] * eye)
+        tau[semi] = floor * scale[semi]
+        got = _cholesky_or_nan(hess[semi] + tau[semi, None, None] * eye)
         ok = ~_failed(got)
-        if chol is None:
-            chol = np.full_like(hess, np.nan)
         chol[semi[ok]] = got[ok]
-        shift = semi[~ok] if semi.size == shift.size else np.sort(np.concatenate([shift[diag[shift].min(axis=1) < 0],
-                                                                                    semi[~ok]]))
-        if not shift.size:
-            return chol
+        todo = np.flatnonzero(_failed(chol))
+        if not todo.size:
+            return chol, tau
     # Indefinite: one eigvalsh (about 60 us at 2H = 40) for the smallest shift.
-    h = hess if shift.size == len(hess) else hess[shift]
-    lam = -np.linalg.eigvalsh(h)[:, 0]
-    tau = (1 + margin) * np.where(lam > 0.0, lam, 0.0) + floor * scale[shift]
+    lam = -_eigvalsh(hess[todo])[:, 0]
+    tau[todo] = (1 + margin) * np.where(lam > 0.0, lam, 0.0) + floor * scale[todo]
     for _ in range(2000):  # rounding can leave a shifted matrix a hair short of positive definite
-        got = _cholesky_or_nan(h + tau[:, None, None] * eye)
+        got = _cholesky_or_nan(hess[todo] + tau[todo, None, None] * eye)
         bad = _failed(got)
-        if chol is None:  # shift is every member, in order
-            chol = got
-        else:
-            chol[shift[~bad]] = got[~bad]
+        chol[todo[~bad]] = got[~bad]
         if not bad.any():
-            return chol
-        shift, tau, h = shift[bad], 2 * tau[bad], h[bad]
+            return chol, tau
+        todo = todo[bad]
+        tau[todo] *= 2
     raise np.linalg.LinAlgError("no shift makes the Hessian positive definite (NaN in it?)")
 
 
@@ -139,10 +144,11 @@ def newton_directions(grad: np.ndarray, hess: np.ndarray, lower: np.ndarray, upp
     u (K, 2H) and hess (K, 2H, 2H).
 
     Variables at a bound whose gradient pushes outward are held (gradient step, which projection
-    zeroes); on the free ones the Newton system with the Hessian shifted to be positive definite.
+    zeroes); on the free ones the Newton system with the Hessian shifted to be positive definite,
+    solved with one LU of the shifted matrix (the Cholesky factor only proves it positive definite).
+    One stack per size of the free set: the reduced systems are smaller, and eigvalsh (about 50 us at
+    2H = 40, the largest cost here) grows as the cube of their size.
     """
-    if len(grad) == 1:  # one agent, as in positive_definite
-        return _newton_one(grad[0], hess[0], lower, upper, u[0], floor, margin)[None]
     r = u - np.clip(u - grad, lower, upper)
     norm = np.sqrt(np.matmul(r[:, None, :], r[:, :, None])[:, 0, 0])  # the same ddot as np.linalg.norm
     eps = np.where(norm < 1e-3, norm, 1e-3)[:, None]  # min(1e-3, norm)
@@ -151,54 +157,23 @@ def newton_directions(grad: np.ndarray, hess: np.ndarray, lower: np.ndarray, upp
     free = ~held
     counts = free.sum(axis=1)
     full = grad.shape[1]
-    for m in sorted(set(counts[counts > 0].tolist())):  # one stack per size of the free set
+    for m in np.unique(counts[counts > 0]).tolist():
         rows = np.flatnonzero(counts == m)
         if m == full:  # nothing held (the common case near the goal): no gather
-            a, g = (hess, grad) if rows.size == len(grad) else (hess[rows], grad[rows])
-            chol = positive_definite(a, floor, margin)
-            d[rows] = -np.linalg.solve(chol.transpose(0, 2, 1), np.linalg.solve(chol, g[:, :, None]))[:, :, 0]
-            continue
-        idx = np.nonzero(free[rows])[1].reshape(len(rows), m)  # (G, m) free positions, ascending
-        chol = positive_definite(hess[rows[:, None, None], idx[:, :, None], idx[:, None, :]], floor, margin)
-        g = grad[rows[:, None], idx][:, :, None]  # (G, m, 1)
-        step = np.linalg.solve(chol.transpose(0, 2, 1), np.linalg.solve(chol, g))[:, :, 0]
-        d[rows[:, None], idx] = -step
-    return d
-
-
-def _positive_definite_one(hess: np.ndarray, floor: float, margin: float) -> np.ndarray:
-    """positive_definite of one matrix (m, m)."""
-    diag = np.diag(hess)
-    scale = max(1.0, float(np.max(np.abs(diag))))
-    if np.min(diag) > 0:
-        try:
-            return np.linalg.cholesky(hess)
-        except np.linalg.LinAlgError:
-            pass
-    eye = _eye(len(hess))
-    if np.min(diag) >= 0:
-        try:
-            return np.linalg.cholesky(hess + floor * scale * eye)
-        except np.linalg.LinAlgError:
-            pass
-    tau = (1 + margin) * max(0.0, -float(np.linalg.eigvalsh(hess)[0])) + floor * scale
-    for _ in range(2000):
-        try:
-            return np.linalg.cholesky(hess + tau * eye)
-        except np.linalg.LinAlgError:
-            tau = 2 * tau
-    raise np.linalg.LinAlgError("no shift makes the Hessian positive definite (NaN in it?)")
-
-
-def _newton_one(grad, hess, lower, upper, u, floor: float, margin: float) -> np.ndarray:
-    """newton_directions of one agent: grad, u (2H,), hess (2H, 2H)."""
-    eps = min(1e-3, float(np.linalg.norm(u - np.clip(u - grad, lower, upper))))
-    held = ((u <= lower + eps) & (grad > 0)) | ((u >= upper - eps) & (grad < 0))
-    d = -grad.copy()
-    free = ~held
-    if free.any():
-        chol = _positive_definite_one(hess[np.ix_(free, free)], floor, margin)
-        d[free] = -np.linalg.solve(chol.T, np.linalg.solve(chol, grad[free]))
+            a = hess.copy() if rows.size == len(grad) else hess[rows]
+            g = grad if rows.size == len(grad) else grad[rows]
+        else:
+            idx = np.nonzero(free[rows])[1].reshape(len(rows), m)  # (G, m) free positions, ascending
+            a = hess[rows[:, None, None], idx[:, :, None], idx[:, None, :]]
+            g = grad[rows[:, None], idx]
+        _, tau = shifted_cholesky(a, floor, margin)
+        diag = np.arange(m)
+        a[:, diag, diag] += tau[:, None]
+        step = _solve(a, g[:, :, None])[:, :, 0]
+        if m == full:
+            d[rows] = -step
+        else:
+            d[rows[:, None], idx] = -step
     return d
 
 

@@ -1,6 +1,7 @@
-"""Closed-loop runs recorded before the one-algorithm refactor (issue 12): the safety net it is checked against.
+"""Closed-loop runs recorded before a refactor: the safety net it is checked against (first issue 12's one-algorithm
+refactor; recorded again on 2026-12-18 for issue 25's structured derivatives, which round differently).
 
-    .venv/bin/python -m tests.reference_runs --write tests/data/reference_runs.npz   # record (today's code)
+    .venv/bin/python -m tests.reference_runs --write tests/data/reference_runs-KEY.npz   # record (today's code)
     .venv/bin/python -m pytest tests/test_reference_runs.py -q                      # compare
 
 Each case runs `simulate` and `simulate_batch`; both must give the recorded poses, inputs and value
@@ -12,6 +13,10 @@ and 1 m (dct10-n3, a lossy codec). So each kind of machine has its own recording
 
     .venv/bin/python -m tests.reference_runs --write tests/data/reference_runs-$(.venv/bin/python -m \
         tests.reference_runs --key).npz
+
+The structured own-block derivatives (issue 25) changed the last bits of every gradient and Hessian, so every
+recording was made again; the AMD EPYC recording (reference_runs.npz, Zen kernels) could not be, and is gone: such a
+machine now skips until someone records there.
 """
 
 from __future__ import annotations

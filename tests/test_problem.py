@@ -1,3 +1,4 @@
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -75,3 +76,54 @@ def test_bad_sizes_are_rejected():
         FormationProblem(1, 5)
     with pytest.raises(ValueError, match="horizon"):
         FormationProblem(2, 0)
+
+
+@pytest.mark.parametrize("n, h", [(2, 5), (4, 20)])
+def test_the_looped_value_functions_equal_the_written_out_ones_bit_for_bit(n, h):
+    """The value kernels are loops over the horizon (mapaccum, a twentieth of the machine code); expanding one into
+    plain SX gives the written-out cost, and both, compiled, must give the same numbers to the last bit, over scales
+    from converged plans (1e-9) to inputs far outside the box."""
+    from dmpc.compiled import Compiled
+    from dmpc.formation import DT_S, CostWeights
+    from dmpc.problem import _others, _own_value, _team_value
+
+    rng = np.random.default_rng(5)
+    w = CostWeights()
+    for build in (_team_value(n, h, w, DT_S), _others(n, h, w, DT_S), _own_value(h, w, DT_S)):
+        expanded = build.expand()  # SX: every stage inlined, the same operations in the same order
+        loop, flat = Compiled(build), Compiled(ca.Function(f"{build.name()}_flat", expanded.sx_in(),
+                                                           expanded.call(expanded.sx_in())))
+        assert loop.native and flat.native
+        for _ in range(200):
+            scale = rng.choice([1e-9, 1e-3, 0.3, 3.0])
+            args = [rng.standard_normal(build.sparsity_in(i).shape) * (scale if i == 1 else 1.0)
+                    for i in range(build.n_in())]
+            if build.n_in() == 6:
+                args[5] = np.array([[float(n)]])
+            got, want = (np.array(c(*args)[0]) for c in (loop, flat))
+            assert np.array_equal(got, want), build.name()
+
+
+@pytest.mark.parametrize("h", [3, 20])
+def test_the_structured_derivatives_equal_automatic_differentiation_of_the_written_out_cost(h):
+    """The own-block gradient and Hessian come from the stages' derivatives (adjoint and second-order adjoint
+    recursions); automatic differentiation of the whole written-out cost is the reference. Agreement to rounding,
+    relative to the largest entry, on plans from converged to far outside the box."""
+    from dmpc.formation import DT_S, CostWeights
+    from dmpc.problem import _own_derivs, _own_value
+
+    w = CostWeights()
+    flat = _own_value(h, w, DT_S).expand()
+    ins = flat.sx_in()
+    cost = flat.call(ins)[0]
+    hess, grad = ca.hessian(cost, ins[1])
+    reference = ca.Function("reference", ins, [cost, grad, hess])
+    structured = _own_derivs(h, w, DT_S)
+    rng = np.random.default_rng(11)
+    for _ in range(100):
+        scale = rng.choice([1e-9, 1e-3, 0.3, 3.0])
+        args = [rng.standard_normal(structured.sparsity_in(i).shape) * (scale if i == 1 else 2.0) for i in range(6)]
+        args[5] = np.array([[float(rng.integers(2, 9))]])
+        for got, want in zip(structured(*args), reference(*args), strict=True):
+            got, want = np.array(ca.densify(got)), np.array(ca.densify(want))
+            assert np.max(np.abs(got - want)) <= 1e-11 * max(np.max(np.abs(want)), 1e-300)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from dmpc import agent
 from dmpc.agent import Agent, SolverConfig
 from dmpc.channel import IdealChannel
 from dmpc.codec import CodecError, make_codec
@@ -38,6 +39,7 @@ from services.environment import configure_core
 SIZES = [(2, 20), (4, 20), (6, 20), (8, 20), (16, 20), (8, 25)]  # (N, H); N = 8, H = 25: the target
 CATEGORIES = {"derivatives": ("others_", "batch_own_derivs_"), "line search": ("own_value_", "own_trials_"),
               "convex step": ("value_",)}
+AGENT_LINALG = ("_cholesky_or_nan", "_solve", "_eigvalsh")  # numpy.linalg's LAPACK calls, made by dmpc.agent directly
 RATE_COLUMNS = {"own_derivs": 64, "own_value": 256}  # the tight loops: each H-only kernel at its largest chunk
 
 
@@ -155,6 +157,9 @@ class _Tally:
                   and callable(fn) and not isinstance(fn, type)}
         for name, fn in linalg.items():
             setattr(np.linalg, name, self._timed(fn))
+        direct = {name: getattr(agent, name) for name in AGENT_LINALG}  # the gufuncs dmpc.agent calls itself
+        for name, fn in direct.items():
+            setattr(agent, name, self._timed(fn))
         try:
             yield
         finally:
@@ -162,6 +167,8 @@ class _Tally:
                 del m.get
             for name, fn in linalg.items():
                 setattr(np.linalg, name, fn)
+            for name, fn in direct.items():
+                setattr(agent, name, fn)
 
     def _timed(self, fn):
         def call(*args, **kwargs):

@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{cpu.stdout.strip() or platform.processor()}, Python {platform.python_version()}.",
             "These machines are shared and noisy: read the numbers as ratios within one run.", ""]
     rows += core_section(args.quick)
-    rows += plugin_sections(args.quick, ("tools.bench.count",))
+    rows += plugin_sections(args.quick, ("tools.bench.count", "tools.bench.versus"))
     rows += script_sections(args.quick)
     rows += plugin_sections(args.quick)
     text = "\n".join(rows) + "\n"
