@@ -45,8 +45,8 @@ RUN --mount=type=secret,id=pip_cert \
 # (deploy/prune-venv.sh says what and how much).
 FROM wheels AS deps
 WORKDIR /app
-# .dockerignore lets in only pyproject.toml, README.md, dmpc/, schemas/, services/, models/ and the
-# two deploy files used here.
+# .dockerignore lets in only pyproject.toml, README.md, dmpc/, schemas/, services/, commands/, training/,
+# models/ and the two deploy files used here.
 COPY . /app
 # Editable, so the code and the shipped models/ stay side by side under /app (the services look for
 # models/ next to the packages); the venv and /app are copied to the same paths below.

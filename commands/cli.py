@@ -4,7 +4,8 @@
     dmpc plot runs/demo
 
 Subcommands that belong to a service live in that service (`services/<name>/main.py` has
-`cli(argv) -> int`); this module only dispatches, so `dmpc agent` never imports torch.
+`cli(argv) -> int`), the operator commands beside this module (commands/), `dmpc train` in training/ and
+`dmpc reproduce` in tools/; this module only dispatches, so `dmpc agent` never imports torch.
 Bad input exits with code 2 and one line on stderr, never a traceback.
 """
 
@@ -16,8 +17,8 @@ import json
 import sys
 from pathlib import Path
 
-from services.environment import configure_core
-from services.errors import UsageError
+from services.common.environment import configure_core
+from services.common.errors import UsageError
 
 # subcommand -> (module, function, one-line help); the module's function takes argv.
 SERVICE_COMMANDS = {
@@ -25,15 +26,15 @@ SERVICE_COMMANDS = {
     "simulator": ("services.simulator.main", "cli", "run the plant simulator process on Zenoh"),
     "metrics": ("services.metrics.main", "cli", "run the metrics service (Prometheus, run records)"),
     "codec-server": ("services.codec_server.main", "cli", "serve codec bundles on Zenoh"),
-    "codec-trainer": ("services.codec_trainer.service", "cli", "the live codec trainer: learns from the swarm's plans, publishes new codec versions"),  # noqa: E501
-    "codecs": ("services.codec_trainer.main", "codecs_cli", "list installed codecs"),
-    "train": ("services.codec_trainer.main", "train_cli", "record data, train and export codecs"),
-    "router": ("services.router", "main", "run a Zenoh router (a Python process; any Zenoh config file)"),
-    "health": ("services.health", "main", "exit 0 when a service is up (container health checks)"),
-    "dashboard": ("services.dashboard", "main", "check every Grafana dashboard query against a Prometheus"),
-    "fleet": ("services.fleet", "main", "start, check and stop the agents of a fleet file on their Docker hosts (Pis)"),
-    "secure": ("services.secure", "main", "write the credentials of a secured swarm (CA, certificates, Zenoh configs)"),
-    "swarm": ("services.swarm", "cli", "start a local multi-process swarm and run one scenario"),
+    "codec-trainer": ("services.codec_trainer.main", "cli", "the live codec trainer: learns from the swarm's plans, publishes new codec versions"),  # noqa: E501
+    "codecs": ("commands.codecs", "main", "list installed codecs"),
+    "train": ("training.main", "train_cli", "record data, train and export codecs"),
+    "router": ("services.router.main", "cli", "run a Zenoh router (a Python process; any Zenoh config file)"),
+    "health": ("commands.health", "main", "exit 0 when a service is up (container health checks)"),
+    "dashboard": ("commands.dashboard", "main", "check every Grafana dashboard query against a Prometheus"),
+    "fleet": ("commands.fleet", "main", "start, check and stop the agents of a fleet file on their Docker hosts (Pis)"),
+    "secure": ("commands.secure", "main", "write the credentials of a secured swarm (CA, certificates, Zenoh configs)"),
+    "swarm": ("commands.swarm", "cli", "start a local multi-process swarm and run one scenario"),
     "reproduce": ("tools.reproduce.report", "cli", "reproduce the paper's tables and figures"),
 }
 
@@ -70,8 +71,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 def add_progress_arguments(p: argparse.ArgumentParser) -> None:
-    """The --quiet / --progress flags (services.runs.add_progress_arguments)."""
-    from services.runs import add_progress_arguments as add
+    """The --quiet / --progress flags (services.common.runs.add_progress_arguments)."""
+    from services.common.runs import add_progress_arguments as add
 
     add(p)
 
@@ -118,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             return int(getattr(importlib.import_module(module), function)(argv[1:]) or 0)
         args = parser().parse_args(argv)
         if args.command == "simulate":
-            from services.runs import run_simulation
+            from services.common.runs import run_simulation
 
             summary = run_simulation(args)
             if args.out and args.plot:

@@ -33,10 +33,10 @@ def zenoh_up(connect: list[str], swarm: str, alive: str | None, timeout_s: float
     import zenoh
 
     from schemas import keys
-    from services.settings import client_config
+    from services.common.settings import client_config
 
     if zenoh_config:  # the service's own credentials (secured swarm)
-        from services.settings import SettingsError, load_zenoh_config
+        from services.common.settings import SettingsError, load_zenoh_config
 
         try:
             conf = load_zenoh_config(Path(zenoh_config))

@@ -27,7 +27,7 @@ from pathlib import Path
 from dmpc.formation import DT_S
 from schemas import keys, wire
 from schemas.messages import StepRecord
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 REPO = Path(__file__).resolve().parent.parent
 STOP_GRACE_S = 5.0
@@ -150,7 +150,7 @@ class Swarm:
 
     def client_config(self, name: str = "launcher"):
         """Returns a Zenoh client config of this swarm's router (with `name`'s credentials when secured)."""
-        from services.settings import client_config, load_zenoh_config
+        from services.common.settings import client_config, load_zenoh_config
 
         if self.options.secure is None:
             return client_config(self.endpoint)
@@ -185,7 +185,7 @@ class Swarm:
             self._spawn("codec-server", ["-m", "services.codec_server", *self.connection("codec-server"),
                                          "--metrics-port", "0", "--versions", str((self.out / "codec-versions").resolve()),
                                          *models])
-            self._spawn("codec-trainer", ["-m", "services.codec_trainer.service", *self.connection("codec-trainer"),
+            self._spawn("codec-trainer", ["-m", "services.codec_trainer", *self.connection("codec-trainer"),
                                           "--metrics-port", "0", "--codec", o.codec, "--train-every", "1",
                                           "--train-seconds", "60", "--torch-threads", "1",
                                           "--data", str((self.out / "codec-trainer").resolve()), *models])
@@ -307,8 +307,8 @@ class _ProgressWatcher:
 
 def options_from_args(args: argparse.Namespace) -> SwarmOptions:
     """Returns SwarmOptions from `dmpc swarm` flags; raises UsageError on bad input."""
-    from services.cli import UsageError
-    from services.runs import validated
+    from commands.cli import UsageError
+    from services.common.runs import validated
 
     if args.runs < 1 or args.sample_every < 1:
         raise UsageError("dmpc swarm: --runs and --sample-every must be at least 1")
@@ -334,7 +334,7 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
 
 
 def parser() -> argparse.ArgumentParser:
-    from services.cli import _Parser, add_progress_arguments, add_simulation_arguments
+    from commands.cli import _Parser, add_progress_arguments, add_simulation_arguments
 
     p = _Parser(allow_abbrev=False, prog="dmpc swarm", description="Run one scenario on a local multi-process swarm (loopback).")
     add_simulation_arguments(p)
@@ -364,8 +364,8 @@ def parser() -> argparse.ArgumentParser:
 
 def cli(argv: list[str] | None = None) -> int:
     """`dmpc swarm ...`: prints the summary line; returns the exit code."""
-    from services.cli import UsageError
-    from services.runs import Progress, progress_wanted
+    from commands.cli import UsageError
+    from services.common.runs import Progress, progress_wanted
 
     try:
         args = parser().parse_args(argv)
@@ -403,7 +403,7 @@ def cli(argv: list[str] | None = None) -> int:
     swarm.stop()
     summary["run_dir"] = str(options.out)
     if args.plot:
-        from services.cli import plot_into
+        from commands.cli import plot_into
 
         summary["plots"] = plot_into(options.out)
     print(json.dumps(summary))

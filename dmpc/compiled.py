@@ -5,7 +5,7 @@ from Python costs 10-30 us per argument in conversions alone. The same function 
 compiled with gcc -O1 and called through its C API on fixed numpy buffers costs about 90 us in
 all (measured here; BENCHMARKS.md has the current numbers). Code generation is deterministic, so
 the shared object is cached in the caller's build cache (`configure(BuildCache(...))`; the services
-pass $DMPC_CACHE_DIR, $DMPC_JIT and $CC in, services.settings.configure_core; default ~/.cache/dmpc) as
+pass $DMPC_CACHE_DIR, $DMPC_JIT and $CC in, services.common.environment.configure_core; default ~/.cache/dmpc) as
 
     <function>_<hash of C source, CasADi version, flags>.<machine>.<hash of `cc --version`>.so
 

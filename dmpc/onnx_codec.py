@@ -74,7 +74,7 @@ def session(model: bytes | str):
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
     # The arena's bookkeeping costs more than plain malloc for these tiny tensors: without it the
-    # unrolled LSTM decoders run about 20 % faster (measured in services/codec_trainer/bench.py).
+    # unrolled LSTM decoders run about 20 % faster (measured in training/bench.py).
     so.enable_cpu_mem_arena = False
     so.log_severity_level = 3
     return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])

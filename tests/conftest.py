@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 configure_core()  # the core reads no environment: the kernel cache and DMPC_JIT of this test process
 
@@ -31,3 +31,9 @@ def session():
     conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     with zenoh.open(conf) as s:
         yield s
+
+
+def pytest_configure(config):
+    # Here, not in pyproject.toml: `soak` tests skip themselves unless selected (`-m soak`), so `make test`'s -m
+    # expression needs no change.
+    config.addinivalue_line("markers", "soak: a soak of real processes through faults (pytest -m soak; root, minutes)")

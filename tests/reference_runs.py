@@ -33,7 +33,7 @@ from dmpc.channel import parse_channel
 from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.scenarios import test_scenario
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 MEDIUM = "medium:rate=1e6,overhead=4e-4,loss=0.05"
 # name: (agents, seeds, seconds, codec, channel, plant, solver settings)

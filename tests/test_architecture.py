@@ -95,7 +95,7 @@ def _paths(text: str) -> list[str]:
 
 def test_every_path_on_the_page_exists():
     paths = _paths(PAGE.read_text())
-    assert "services/node.py" in paths and "dmpc/" in paths
+    assert "services/common/node.py" in paths and "dmpc/" in paths
     missing = [p for p in paths if not (ROOT / p).exists()]
     assert not missing, f"docs/ARCHITECTURE.md names paths that do not exist: {missing}"
 

@@ -5,11 +5,11 @@ import sys
 import numpy as np
 import pytest
 
-from services.runs import TRAJECTORY_HEADER, read_run
+from services.common.runs import TRAJECTORY_HEADER, read_run
 
 
 def dmpc(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "commands.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
 def test_simulate_output_files_round_trip(tmp_path):
@@ -59,7 +59,7 @@ def test_bad_input_is_one_line_and_exit_code_2(args, needle):
 
 # The runtime image has no torch: every command it runs must import and parse its settings without it.
 # (`dmpc codec-server` once crashed there because its settings module imported the torch models.)
-NO_TORCH = "import sys; sys.modules['torch'] = None; from services.cli import main; sys.exit(main(sys.argv[1:]))"
+NO_TORCH = "import sys; sys.modules['torch'] = None; from commands.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
 @pytest.mark.parametrize("command", ["agent", "simulator", "metrics", "codec-server", "codecs"])
@@ -91,11 +91,11 @@ def _undocumented(p, where: str) -> list[str]:
 def test_every_option_has_help_text():
     import importlib
 
-    from services.cli import parser
+    from commands.cli import parser
 
     missing = _undocumented(parser(), "dmpc")
-    for module in ("services.router", "services.health", "services.dashboard", "services.fleet", "services.secure",
-                   "services.swarm", "tools.reproduce.main"):
+    for module in ("services.router.config", "commands.health", "commands.dashboard", "commands.fleet", "commands.secure",
+                   "commands.swarm", "tools.reproduce.main"):
         missing += _undocumented(importlib.import_module(module).parser(), module)
     for module, name in (("services.agent.config", "AgentConfig"), ("services.simulator.config", "SimulatorConfig"),
                          ("services.metrics.config", "MetricsConfig"), ("services.codec_server.config", "CodecServerConfig")):
@@ -107,8 +107,8 @@ def test_every_option_has_help_text():
 def test_version_and_one_vocabulary_for_timing_and_seconds():
     proc = dmpc("--version")
     assert proc.returncode == 0 and proc.stdout.startswith("dmpc ")
-    from services.cli import parser
-    from services.swarm import parser as swarm_parser
+    from commands.cli import parser
+    from commands.swarm import parser as swarm_parser
 
     flags = {s for a in swarm_parser()._actions for s in a.option_strings}
     assert "--timing" in flags and "--mode" not in flags  # --mode is the Zenoh session mode elsewhere

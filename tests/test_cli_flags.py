@@ -50,18 +50,19 @@ def _walk(parser: argparse.ArgumentParser):
 
 def _reachable_parsers() -> list[argparse.ArgumentParser]:
     """Returns the parsers of every `dmpc` subcommand, built as the commands build them."""
-    from services import cli, dashboard, fleet, health, router, secure, swarm
+    from commands import cli, codecs, dashboard, fleet, health, secure, swarm
     from services.agent.config import AgentConfig
     from services.codec_server.config import CodecServerConfig
     from services.codec_trainer.config import CodecTrainerConfig
-    from services.codec_trainer.main import codecs_parser, train_parser
+    from services.common.settings import parser_for
     from services.metrics.config import MetricsConfig
-    from services.settings import parser_for
+    from services.router import config as router
     from services.simulator.config import SimulatorConfig
     from tools.reproduce import main as reproduce
+    from training.main import train_parser
 
     made = [cli.parser(), dashboard.parser(), fleet.parser(), health.parser(), router.parser(), secure.parser(),
-            swarm.parser(), reproduce.parser(), train_parser(), codecs_parser()]
+            swarm.parser(), reproduce.parser(), train_parser(), codecs.parser()]
     made += [parser_for(model, model.__name__) for model in (AgentConfig, CodecServerConfig, CodecTrainerConfig,
                                                              MetricsConfig, SimulatorConfig)]
     return [p for top in made for p in _walk(top)]
@@ -81,7 +82,7 @@ def test_every_reachable_parser_refuses_abbreviations():
     (["train", "build", "--quic"], "--quic"),
 ])
 def test_an_abbreviated_flag_is_refused_by_name(argv, flag):
-    proc = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=ROOT, capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "commands.cli", *argv], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert flag in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

@@ -34,8 +34,8 @@ def _free_port() -> int:
 def models(tmp_path_factory) -> Path:
     """Returns a models folder with a pca10 bundle (fitted on DCT-smooth plans) and an untrained shred."""
     torch = pytest.importorskip("torch")
-    from services.codec_trainer.export import export, export_pca
-    from services.codec_trainer.models import Arch, Codec
+    from training.export import export, export_pca
+    from training.models import Arch, Codec
 
     root = tmp_path_factory.mktemp("models")
     rng = np.random.default_rng(0)
@@ -113,7 +113,7 @@ def test_queryable_serves_bundles_to_a_second_session(models, tmp_path):
 # --- signed bundles ---------------------------------------------------------------------------
 
 def _keypair(tmp_path, name):
-    from services.secure import init
+    from commands.secure import init
 
     init("codectest", 2, tmp_path / name, ["tls/localhost:7447"], days=1)
     return (tmp_path / name / "codec-signing.key").read_bytes(), (tmp_path / name / "codec-signing.pub").read_bytes()
@@ -150,8 +150,8 @@ def test_an_agent_refuses_a_forged_served_bundle_and_counts_it(models, tmp_path)
 
     from schemas.codec import sign_bundles
     from services.agent import telemetry as tm
+    from services.agent.codec import CodecRefused, load_codec
     from services.agent.config import AgentConfig
-    from services.agent.main import CodecRefused, load_codec
 
     private, public = _keypair(tmp_path, "swarm")
     other_private, _ = _keypair(tmp_path, "attacker")

@@ -14,12 +14,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from services.codec_trainer import main as trainer_main  # noqa: E402
-from services.codec_trainer.config import TrainConfig  # noqa: E402
-from services.codec_trainer.export import decoder_model, encoder_model, export, parity  # noqa: E402
-from services.codec_trainer.models import NAMES, Arch, Codec  # noqa: E402
-from services.codec_trainer.record import fingerprint, load, record_scenario  # noqa: E402
-from services.codec_trainer.train import Data, fit, search  # noqa: E402
+from commands import codecs as codecs_command  # noqa: E402
+from training import main as trainer_main  # noqa: E402
+from training.config import TrainConfig  # noqa: E402
+from training.export import decoder_model, encoder_model, export, parity  # noqa: E402
+from training.models import NAMES, Arch, Codec  # noqa: E402
+from training.record import fingerprint, load, record_scenario  # noqa: E402
+from training.train import Data, fit, search  # noqa: E402
 
 # torch's first optimizer step sets TORCHINDUCTOR_CACHE_DIR in os.environ; do it at import, before
 # the fixture that checks tests leave the environment unchanged.
@@ -86,7 +87,7 @@ def test_onnx_export_matches_torch(name, layers, activation):
 
 
 def test_export_refuses_a_graph_that_differs_from_torch(tmp_path, monkeypatch):
-    from services.codec_trainer import export as export_module
+    from training import export as export_module
 
     model = Codec(Arch("shred"))
     monkeypatch.setattr(export_module, "parity_report",
@@ -98,7 +99,7 @@ def test_export_refuses_a_graph_that_differs_from_torch(tmp_path, monkeypatch):
 
 
 def test_parity_admits_a_kernel_within_float32_rounding_of_the_exact_model_and_nothing_more():
-    from services.codec_trainer.export import float32_budget, parity_passes
+    from training.export import float32_budget, parity_passes
 
     one_layer = float32_budget(Arch("lstmp", layers=1), 25)
     assert float32_budget(Arch("lstmp", layers=2), 25) == 2 * one_layer  # per cell and layer
@@ -150,7 +151,7 @@ def test_the_batched_recording_gives_the_plans_of_one_simulate_per_scenario_bit_
     from dmpc.agent import SolverConfig
     from dmpc.closed_loop import simulate
     from dmpc.scenarios import training_scenario
-    from services.codec_trainer.record import batches, record_batch
+    from training.record import batches, record_batch
 
     jobs = [(seed, 20, 2.0, 3) for seed in (0, 3, 11)] + [(seed, 22, 2.0, 3) for seed in (5, 8)]
     groups = batches(jobs, size=2)
@@ -167,8 +168,8 @@ def test_the_batched_recording_gives_the_plans_of_one_simulate_per_scenario_bit_
 
 
 def test_a_recording_stopped_part_way_goes_on_with_the_scenarios_it_has_not_got(tmp_path):
-    from services.codec_trainer.config import RecordConfig
-    from services.codec_trainer.record import record
+    from training.config import RecordConfig
+    from training.record import record
 
     config = RecordConfig(scenarios_main=2, scenarios_per_extra_horizon=0, extra_horizons=(), duration_s=1.0, workers=1)
     parts = tmp_path / "plans.parts"
@@ -191,7 +192,7 @@ def test_a_recording_stopped_part_way_goes_on_with_the_scenarios_it_has_not_got(
 
 
 def test_stitched_sequences_join_two_plans_of_one_scenario_k_steps_apart():
-    from services.codec_trainer.train import stitch, stitch_pairs
+    from training.train import stitch, stitch_pairs
 
     seeds = np.repeat([7, 9], 8)  # two scenarios of 4 steps x 2 candidates
     pairs = stitch_pairs(seeds, candidates=2, steps=1)
@@ -206,7 +207,7 @@ def test_stitched_sequences_join_two_plans_of_one_scenario_k_steps_apart():
 
 
 def test_stitched_training_sequences_use_no_row_of_their_sources_validation_split():
-    from services.codec_trainer.train import split_data, stitch_pairs
+    from training.train import split_data, stitch_pairs
 
     seeds = np.repeat(np.arange(20), 40)  # 20 scenarios x 10 steps x 4 candidates
     plans = {25: np.repeat(np.arange(800, dtype=np.float32)[:, None, None], 25, axis=1).repeat(2, axis=2)}
@@ -256,7 +257,7 @@ def test_a_training_in_two_sittings_gives_the_weights_of_one(tmp_path):
 
 
 def test_a_time_boxed_codec_goes_on_in_the_next_sitting_with_the_same_settings(tmp_path):
-    from services.codec_trainer.train import train_codec
+    from training.train import train_codec
 
     recorded = {20: plans(300, 20, 1)}
     config = TrainConfig(codecs=("shred-s",), samples_main=300, search_samples=100, trials=1, trial_epochs=1,
@@ -286,7 +287,7 @@ def test_search_is_resumable_from_sqlite(tmp_path):
 def test_cli_bad_input_is_one_line_and_exit_2(capsys):
     assert trainer_main.train_cli(["fly"]) == 2
     assert trainer_main.train_cli(["build", "--codecs", "shred,gpt"]) == 2
-    assert trainer_main.codecs_cli(["--colour"]) == 2
+    assert codecs_command.main(["--colour"]) == 2
     assert trainer_main.train_cli(["build", "--quick", "--signing-key", "/nonexistent/codec-signing.key"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 4 and all("Traceback" not in line for line in err) and "signing-key" in err[-1]
@@ -295,7 +296,7 @@ def test_cli_bad_input_is_one_line_and_exit_2(capsys):
 
 
 def test_a_recording_of_longer_horizons_is_a_test_set_of_its_own(tmp_path):
-    from services.codec_trainer.evaluate import validation_mse
+    from training.evaluate import validation_mse
 
     rng = np.random.default_rng(0)
     arrays = {"h20": rng.uniform(-1, 1, (8, 20, 2)).astype(np.float32), "seeds_h20": np.arange(8),
@@ -312,15 +313,15 @@ def test_a_recording_of_longer_horizons_is_a_test_set_of_its_own(tmp_path):
     assert float(first.splitlines()[-1].split("|")[2]) != float(dct.split("|")[2])  # u(0) alone
 
 
-def test_codecs_cli_lists_json(capsys, tmp_path):
-    assert trainer_main.codecs_cli(["--json", "--models", str(tmp_path)]) == 0
+def test_dmpc_codecs_lists_json(capsys, tmp_path):
+    assert codecs_command.main(["--json", "--models", str(tmp_path)]) == 0
     rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
     assert rows["f16"]["wire_bytes_h20"] == 80 and rows["dct10"]["wire_bytes_h20"] == 40
     assert rows["shred"]["status"] == "unavailable"  # nothing in the empty folder
 
 
 def test_the_paper_scale_build_records_and_uses_what_the_paper_did():
-    from services.codec_trainer.main import _build_config
+    from training.main import _build_config
 
     config = _build_config(_args(paper_scale=True, train_seconds=900.0, stitch_to=30))
     assert (config.record.scenarios_main, config.record.scenarios_per_extra_horizon) == (2000, 200)
@@ -345,7 +346,7 @@ def test_quick_build_config_is_small():
 
 
 def test_a_scaled_variant_can_take_its_paper_codecs_settings_instead_of_a_search(tmp_path):
-    from services.codec_trainer.train import paper_codec_params, train_codec
+    from training.train import paper_codec_params, train_codec
 
     (tmp_path / "models" / "lstmp").mkdir(parents=True)
     (tmp_path / "models" / "lstmp" / "manifest.json").write_text(json.dumps(
@@ -370,8 +371,8 @@ def test_the_manifest_records_the_builds_own_time_boxes_not_the_exports_flags():
 
 
 def test_the_papers_table_settings_replace_the_search():
-    from services.codec_trainer.config import PAPER_TABLE, TrainConfig
-    from services.codec_trainer.train import arch_from, paper_table_params
+    from training.config import PAPER_TABLE, TrainConfig
+    from training.train import arch_from, paper_table_params
 
     params = paper_table_params("shred")
     arch = arch_from("shred", params)

@@ -31,8 +31,8 @@ from tests.test_codec_server import _client, _free_port, _served
 def shipped(tmp_path_factory) -> Path:
     """Returns a models folder with an untrained shred bundle (version 1: no "version" in its manifest)."""
     torch = pytest.importorskip("torch")
-    from services.codec_trainer.export import export
-    from services.codec_trainer.models import Arch, Codec
+    from training.export import export
+    from training.models import Arch, Codec
 
     root = tmp_path_factory.mktemp("shipped")
     smooth = DctCodec().decode(np.random.default_rng(0).normal(0, 0.3, (64, 10)), 20).astype(np.float32)

@@ -18,7 +18,7 @@ from dmpc.formation import InputBox
 from dmpc.onnx_codec import LEARNED, SCALED, OnnxCodec
 
 torch = pytest.importorskip("torch")
-from services.codec_trainer.export import parity_passes  # noqa: E402
+from training.export import parity_passes  # noqa: E402
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models"
 
@@ -33,7 +33,7 @@ def smooth_plans(batch: int, horizon: int, seed: int = 0) -> np.ndarray:
 
 def controller_plans() -> np.ndarray:
     """Returns agent 0's candidates of the first 10 s of an unseen training-distribution scenario."""
-    from services.codec_trainer.record import record_scenario
+    from training.record import record_scenario
 
     return record_scenario((100_000, 20, 10.0, 3))[2].astype(np.float64)
 
@@ -41,8 +41,8 @@ def controller_plans() -> np.ndarray:
 @pytest.fixture(scope="module")
 def bundles(tmp_path_factory) -> Path:
     """Returns a folder with untrained bundles of all six codecs and pca10 (export and parity are real)."""
-    from services.codec_trainer.export import export, export_pca
-    from services.codec_trainer.models import FIXED_HORIZON, Arch, Codec
+    from training.export import export, export_pca
+    from training.models import FIXED_HORIZON, Arch, Codec
 
     root = tmp_path_factory.mktemp("models")
     torch.manual_seed(0)

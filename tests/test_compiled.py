@@ -8,7 +8,7 @@ import pytest
 
 from dmpc import compiled
 from dmpc.compiled import Compiled
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 
 def _fn(name="k_test"):
@@ -81,7 +81,7 @@ def test_dmpc_jit_0_runs_the_virtual_machine(cache):
 _CONCURRENT = """
 import sys, numpy as np, casadi as ca
 from dmpc.compiled import Compiled
-from services.environment import configure_core
+from services.common.environment import configure_core
 configure_core()
 x = ca.SX.sym("x", 3)
 k = Compiled(ca.Function("k_race", [x], [ca.sumsqr(x) * ca.sin(x[0]), ca.jacobian(ca.sin(x) * x[2], x)]))

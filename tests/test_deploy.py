@@ -58,7 +58,7 @@ SERVICE_CONFIG = {
     "codec-trainer": "services.codec_trainer.config",
 }
 # `dmpc <subcommand>` with an argparse parser of its own (module with `parser()`).
-TOOL_PARSERS = {"router": "services.router", "health": "services.health", "dashboard": "services.dashboard"}
+TOOL_PARSERS = {"router": "services.router.config", "health": "commands.health", "dashboard": "commands.dashboard"}
 # DMPC_* variables read outside the settings classes (the core's os.environ look-ups).
 CORE_ENV = {m for f in (ROOT / "dmpc").glob("*.py") for m in re.findall(r'environ\.get\("(DMPC_\w+)"', f.read_text())}
 METRICS_PORT = 9100
@@ -342,7 +342,7 @@ def test_mixed_override_puts_one_agent_on_arm64_and_shares_no_volume(models):
 # --- every `dmpc ...` command parses with the real settings of its service --------------------
 
 def _settings_class(module_name: str):
-    from services.settings import ConnectionSettings
+    from services.common.settings import ConnectionSettings
 
     module = importlib.import_module(module_name)
     classes = [c for _, c in inspect.getmembers(module, inspect.isclass)
@@ -353,7 +353,7 @@ def _settings_class(module_name: str):
 
 def _check_invocation(argv: list[str], env: dict[str, str], where: str, monkeypatch):
     """Returns the settings (or argparse namespace) of `dmpc argv`, parsed by the command's own parser under env."""
-    from services.cli import SERVICE_COMMANDS
+    from commands.cli import SERVICE_COMMANDS
 
     subcommand, args = argv[0], argv[1:]
     assert subcommand in SERVICE_COMMANDS, f"{where}: `dmpc {subcommand}` is not a subcommand"
@@ -365,7 +365,7 @@ def _check_invocation(argv: list[str], env: dict[str, str], where: str, monkeypa
     module, function, _ = SERVICE_COMMANDS[subcommand]
     assert callable(getattr(importlib.import_module(module), function, None)), f"{module}.{function} is missing"
     model = _settings_class(SERVICE_CONFIG[subcommand])
-    from services.settings import SettingsError, parse_settings, parser_for
+    from services.common.settings import SettingsError, parse_settings, parser_for
 
     # argparse would accept `--duration` for `--duration-s`; a deployment file spells flags out.
     options = parser_for(model, f"dmpc {subcommand}")._option_string_actions
@@ -524,7 +524,7 @@ def _exported_metrics() -> dict[str, tuple[str, set[str]]]:
 
     found = {}
     for module_name in ("services.agent.telemetry", "services.metrics.main", "services.codec_server.main",
-                        "services.codec_trainer.service"):
+                        "services.codec_trainer.main"):
         for obj in vars(importlib.import_module(module_name)).values():
             if isinstance(obj, MetricWrapperBase):
                 name = obj._name + ("_total" if obj._type == "counter" else "")
@@ -612,7 +612,7 @@ def test_dashboard_is_consistent(models):
 def test_dashboard_queries_parse_with_promtool(tmp_path):
     # promtool has no expression checker; a rules file of every expression, variables substituted as
     # `dmpc dashboard check` does, is parsed by it.
-    from services.dashboard import panel_queries, substitute
+    from commands.dashboard import panel_queries, substitute
 
     promtool = _need("promtool", "apt-get install prometheus")
     exprs = [substitute(e, {}) for _, q in panel_queries(_dashboard()) for e in q]
@@ -629,7 +629,7 @@ def test_dashboard_queries_parse_with_promtool(tmp_path):
 def test_router_configs_are_valid_and_each_service_connects_with_its_own_credentials(models, tmp_path):
     import zenoh
 
-    from services.secure import init
+    from commands.secure import init
 
     plain = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / "router.json5"))  # strict: unknown keys fail
     assert json.loads(plain.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
@@ -676,7 +676,7 @@ def _secret_paths_read(name: str, service: dict, router_config: dict) -> set[str
 
 @pytest.mark.parametrize("model", [COMPOSE, "offline", "mixed"], ids=["compose", "offline", "offline+arm64"])
 def test_each_container_holds_only_the_credentials_its_process_reads(models, model, tmp_path):
-    from services.secure import init
+    from commands.secure import init
 
     init("lab", 4, tmp_path / "secrets", ["tls/router:7447"], days=1, models=None)
     router_config = json.loads("".join(line for line in (tmp_path / "secrets" / "router.json5").read_text().splitlines()
@@ -803,7 +803,7 @@ def test_dockerfile_builds_for_amd64_and_arm64():
 def test_dockerignore_lets_in_what_the_image_copies():
     lines = [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()]
     assert lines[lines.index("*")] == "*"
-    for path in ("pyproject.toml", "README.md", "dmpc/", "schemas/", "services/", "models/",
+    for path in ("pyproject.toml", "README.md", "dmpc/", "schemas/", "services/", "commands/", "training/", "models/",
                  "deploy/requirements-runtime.txt", "deploy/prune-venv.sh"):
         assert f"!{path}" in lines, path
 

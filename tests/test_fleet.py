@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
+from commands.fleet import Fleet, FleetError
 from services.agent.config import AgentConfig
-from services.fleet import Fleet, FleetError
-from services.settings import parse_settings
+from services.common.settings import parse_settings
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "deploy" / "pi" / "fleet.example.toml"
 
@@ -16,7 +16,7 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "deploy" / "pi" / "fleet.exam
 @pytest.fixture
 def example(tmp_path):
     """Returns the example fleet file beside credentials of `dmpc secure init` for its swarm."""
-    from services.secure import init
+    from commands.secure import init
 
     init("lab", 4, tmp_path / "secrets", ["tls/192.168.1.10:7447"], days=1)
     path = tmp_path / "fleet.toml"
@@ -86,7 +86,7 @@ def test_two_agents_on_one_host_with_their_own_ports_are_fine(tmp_path):
 
 
 def test_the_command_reports_a_bad_file_in_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "fleet", "status", str(tmp_path / "none.toml")],
+    proc = subprocess.run([sys.executable, "-m", "commands.cli", "fleet", "status", str(tmp_path / "none.toml")],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "none.toml" in proc.stderr
@@ -94,7 +94,7 @@ def test_the_command_reports_a_bad_file_in_one_line(tmp_path):
 
 @pytest.mark.parametrize("api, refused", [("1.40", True), ("1.24", True), ("1.41", False), ("1.45", False), ("1.100", False)])
 def test_an_engine_older_than_the_minimum_is_refused_before_anything_starts(api, refused):
-    from services.fleet import FleetError, check_engine
+    from commands.fleet import FleetError, check_engine
 
     if refused:
         with pytest.raises(FleetError, match=r"API 1\.41 \(Docker Engine 20\.10\) or later"):
@@ -107,7 +107,7 @@ def test_fleet_and_engine_script_and_readme_name_one_minimum():
     import re
     from pathlib import Path
 
-    from services.fleet import MIN_ENGINE_API
+    from commands.fleet import MIN_ENGINE_API
 
     root = Path(__file__).resolve().parents[1]
     script = (root / "deploy" / "offline" / "engine.sh").read_text()

@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 import zenoh
 
+from commands.swarm import free_port, start_process, terminate, wait_for_port
 from schemas import keys, wire
 from schemas.codec import CodecVersion
-from services.settings import client_config
-from services.swarm import free_port, start_process, terminate, wait_for_port
+from services.common.settings import client_config
 
 pytest.importorskip("torch")
 SWARM = "live"
@@ -61,7 +61,7 @@ def test_a_trained_version_reaches_the_agents_at_the_next_run(tmp_path):
         procs["codec-server"] = _spawn("codec-server", ["services.codec_server", *bus, "--metrics-port", "0",
                                                         "--versions", str(tmp_path / "versions")], logs)
         procs["codec-trainer"] = _spawn("codec-trainer", [
-            "services.codec_trainer.service", *bus, "--metrics-port", "0", "--codec", "shred",
+            "services.codec_trainer", *bus, "--metrics-port", "0", "--codec", "shred",
             "--data", str(tmp_path / "trainer"), "--train-every", "1", "--min-sequences", "64", "--epochs", "4",
             "--train-seconds", "60", "--torch-threads", "1"], logs)
         procs["metrics"] = _spawn("metrics", ["services.metrics", *bus, "--metrics-port", "0", "--runs", "2",

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from services.swarm import SwarmOptions
+from commands.swarm import SwarmOptions
 from tools.netns_swarm import Topology, namespaces_with_prefix, rate_bits_per_s, run_one
 
 

@@ -5,7 +5,7 @@
 
 import time
 
-from services.node import Node, Presence, Received
+from services.common.node import Node, Presence, Received
 
 
 class _Recorder(Node):

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from commands import secure
 from schemas import keys
-from services import secure
 from services.agent.config import AgentConfig
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from services.swarm import Swarm, SwarmOptions, free_port, terminate, wait_for_port
+from commands.swarm import Swarm, SwarmOptions, free_port, terminate, wait_for_port
 
 PROMETHEUS = shutil.which("prometheus") or "/usr/bin/prometheus"
 

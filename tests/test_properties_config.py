@@ -26,15 +26,15 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from commands.fleet import Fleet, FleetError
 from schemas import messages as m
 from schemas import wire
 from services.agent.config import AgentConfig
 from services.codec_server.config import CodecServerConfig
 from services.codec_trainer.config import CodecTrainerConfig
-from services.fleet import Fleet, FleetError
+from services.common.settings import SettingsError, load_zenoh_config, parse_settings, zenoh_config
 from services.metrics.config import MetricsConfig
 from services.metrics.record import RunRecord
-from services.settings import SettingsError, load_zenoh_config, parse_settings, zenoh_config
 from services.simulator.config import SimulatorConfig
 from tests.test_properties import FILES, MESSAGES, PROPERTY, ROOT, deep, json_values, mutated, names, rows, text
 from tools.reproduce.main import read_records

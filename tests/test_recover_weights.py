@@ -16,8 +16,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dmpc.onnx_codec import CodecError, OnnxCodec, default_models_dir  # noqa: E402
-from services.codec_trainer.main import train_cli  # noqa: E402
-from services.codec_trainer.recover import recover  # noqa: E402
+from training.main import train_cli  # noqa: E402
+from training.recover import recover  # noqa: E402
 
 SHIPPED = default_models_dir()
 
@@ -85,7 +85,7 @@ def test_weights_the_export_never_writes_are_refused_not_dropped(tmp_path):
 
 
 def test_the_zero_anchor_rebuilds_the_zero_plan_as_zero_and_moves_nothing_else():
-    from services.codec_trainer.models import Arch, Codec, anchor_zero
+    from training.models import Arch, Codec, anchor_zero
 
     model = recover(SHIPPED / "shred")
     zero = torch.zeros(1, 20, 2)

@@ -63,7 +63,7 @@ def test_a_record_from_before_the_family_field_resumes_as_a_random_task():
 
 
 def test_unknown_experiment_is_a_usage_error():
-    from services.errors import UsageError
+    from services.common.errors import UsageError
 
     with pytest.raises(UsageError, match="unknown experiment"):
         jobs_for("table-h99", 1, None)
@@ -275,7 +275,7 @@ def test_a_killed_reproduce_writes_its_session_and_exits_as_killed(tmp_path):
     import subprocess
     import sys
 
-    argv = [sys.executable, "-m", "services.cli", "reproduce", "table-h20", "--codecs", "none", "--agents", "2",
+    argv = [sys.executable, "-m", "commands.cli", "reproduce", "table-h20", "--codecs", "none", "--agents", "2",
             "--scenarios", "200", "--workers", "1", "--out", str(tmp_path)]
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
     line = proc.stderr.readline()  # "table-h20: 200 runs, 0 already done, 200 to go (1 workers)": in run_jobs now

@@ -12,10 +12,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from training.export import decoder_model, encoder_model, export, parity  # noqa: E402
+from training.models import NAMES, Arch, Codec, anchor_zero, parse_name  # noqa: E402
+from training.train import Data, evaluate, fit  # noqa: E402
+
 from dmpc.onnx_codec import OnnxCodec  # noqa: E402
-from services.codec_trainer.export import decoder_model, encoder_model, export, parity  # noqa: E402
-from services.codec_trainer.models import NAMES, Arch, Codec, anchor_zero, parse_name  # noqa: E402
-from services.codec_trainer.train import Data, evaluate, fit  # noqa: E402
 
 _w = torch.zeros(1, requires_grad=True)
 torch.optim.Adam([_w]).step()  # torch sets TORCHINDUCTOR_CACHE_DIR on its first step: before the env fixture
@@ -115,7 +116,7 @@ def test_the_zero_anchor_is_refused_for_a_scaled_codec():
 
 
 def test_the_bench_compares_each_variant_with_its_paper_codec_at_the_same_horizon():
-    from services.codec_trainer.bench import variant_ratios
+    from training.bench import variant_ratios
 
     lines = variant_ratios({("shred", 20): 10.0, ("shred-s", 20): 11.0, ("lstmp", 25): 20.0, ("lstmp-s", 25): 50.0,
                             ("ae-s", 20): 9.0})

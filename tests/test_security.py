@@ -21,9 +21,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from commands.secure import init
 from schemas import keys
-from services.secure import init
-from services.settings import load_zenoh_config
+from services.common.settings import load_zenoh_config
 
 REPO = Path(__file__).resolve().parent.parent
 SWARM = "sec"
@@ -45,7 +45,7 @@ def bus(tmp_path_factory):
     init(SWARM, 3, out, [endpoint], days=2)
     log_path = out.parent / "router.log"
     with open(log_path, "w") as log:
-        router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--zenoh-config",
+        router = subprocess.Popen([sys.executable, "-m", "commands.cli", "router", "--zenoh-config",
                                    str(out / "router.json5"), "--listen", f"tls/127.0.0.1:{port}"],
                                   cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                                   env={**os.environ, "RUST_LOG": "warn,zenoh_transport::unicast::establishment=debug"})
@@ -199,8 +199,8 @@ def test_metrics_may_listen_but_not_speak(bus):
 
 
 def test_a_secured_sync_swarm_gives_the_unsecured_trajectory(tmp_path):
-    from services.runs import read_run
-    from services.swarm import Swarm, SwarmOptions
+    from commands.swarm import Swarm, SwarmOptions
+    from services.common.runs import read_run
 
     creds = tmp_path / "creds"
     init("securelab", 2, creds, ["tls/localhost:7447"], days=1)

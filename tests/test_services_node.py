@@ -1,4 +1,4 @@
-"""The simulator and the metrics service as services.node.Node subclasses, on a real Zenoh session.
+"""The simulator and the metrics service as services.common.node.Node subclasses, on a real Zenoh session.
 
     .venv/bin/python -m pytest tests/test_services_node.py -q
 

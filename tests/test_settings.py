@@ -6,8 +6,8 @@
 import pytest
 
 from services.agent.config import AgentConfig
+from services.common.settings import SettingsError, parse_settings, zenoh_config
 from services.metrics.config import MetricsConfig
-from services.settings import SettingsError, parse_settings, zenoh_config
 from services.simulator.config import SimulatorConfig
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from commands.swarm import Swarm, SwarmOptions
 from dmpc.agent import SolverConfig
 from dmpc.closed_loop import simulate
 from dmpc.codec import CodecError, make_codec
@@ -22,9 +23,8 @@ from dmpc.scenarios import test_scenario
 from schemas import keys, wire
 from schemas.messages import Input, Plan, StepRecord
 from services.agent.inbox import Inbox
-from services.runs import read_run
-from services.settings import client_config
-from services.swarm import Swarm, SwarmOptions
+from services.common.runs import read_run
+from services.common.settings import client_config
 
 # --- the inbox: pure bookkeeping of what arrived when ---
 
@@ -86,7 +86,7 @@ def _learned_codec(tmp_path):
     """Returns (codec, models dir) of `shred`: the shipped models/, else the codecs' quick build (copied)."""
     import shutil
 
-    from services.swarm import REPO
+    from commands.swarm import REPO
 
     try:
         return make_codec("shred"), None
@@ -242,11 +242,11 @@ def test_agent_fetches_its_codec_from_the_codec_server(tmp_path):
     import subprocess
     import sys
 
+    from commands.swarm import REPO, free_port, wait_for_port
+    from services.agent.codec import load_codec
     from services.agent.config import AgentConfig
-    from services.agent.main import load_codec
-    from services.swarm import REPO, free_port, wait_for_port
 
-    export = pytest.importorskip("services.codec_trainer.export")
+    export = pytest.importorskip("training.export")
     plans = np.random.default_rng(0).uniform(-1, 1, size=(200, 20, 2))
     export.export_pca(plans, tmp_path / "models" / "pca10", {})
     port, swarm = free_port(), "fetch"
@@ -255,7 +255,7 @@ def test_agent_fetches_its_codec_from_the_codec_server(tmp_path):
     procs = [subprocess.Popen([sys.executable, "-m", "services.router", "--listen", endpoint], cwd=REPO)]
     try:
         assert wait_for_port(port, 15.0)
-        procs.append(subprocess.Popen([sys.executable, "-m", "services.cli", "codec-server", *common,
+        procs.append(subprocess.Popen([sys.executable, "-m", "commands.cli", "codec-server", *common,
                                        "--models", str(tmp_path / "models")], cwd=REPO))
         with zenoh.open(client_config(endpoint)) as session:
             deadline = time.monotonic() + 30.0
@@ -279,7 +279,7 @@ def test_services_play_run_after_run_and_each_run_gets_its_record(tmp_path):
     import subprocess
     import sys
 
-    from services.swarm import REPO, free_port, wait_for_port
+    from commands.swarm import REPO, free_port, wait_for_port
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

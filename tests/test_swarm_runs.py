@@ -9,9 +9,9 @@ import json
 
 import pytest
 
+from commands.swarm import SIMULATOR_WAITS, Swarm, SwarmOptions
+from commands.swarm import cli as swarm_cli
 from dmpc.scenarios import parking_scenario
-from services.swarm import SIMULATOR_WAITS, Swarm, SwarmOptions
-from services.swarm import cli as swarm_cli
 
 
 def test_two_runs_each_get_their_record_and_the_summary_lists_both(tmp_path):

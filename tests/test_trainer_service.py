@@ -31,9 +31,12 @@ from dmpc.onnx_codec import default_models_dir  # noqa: E402
 from schemas import keys, wire  # noqa: E402
 from schemas.codec import CodecVersion, PlanSample, TrainRequest, unpack_bundle  # noqa: E402
 from schemas.messages import Plan, RunControl, ScenarioModel  # noqa: E402
-from services.codec_trainer import service  # noqa: E402
+from services.codec_trainer import main as trainer  # noqa: E402
 from services.codec_trainer.config import CodecTrainerConfig  # noqa: E402
-from services.codec_trainer.record import record_scenario  # noqa: E402
+from training import live  # noqa: E402
+from training.bundle import Rejected, check_trained  # noqa: E402
+from training.live import Trained  # noqa: E402
+from training.record import record_scenario  # noqa: E402
 
 # torch's first optimizer step sets TORCHINDUCTOR_CACHE_DIR in os.environ; do it at import, before
 # the fixture that checks tests leave the environment unchanged.
@@ -79,7 +82,7 @@ def running_trainer(tmp_path: Path, swarm: str, **settings):
                                 metrics_port=0, log_level="warning", **values)
     stop = threading.Event()
     result: list[int] = []
-    thread = threading.Thread(target=lambda: result.append(service.main(config, stop)), daemon=True)
+    thread = threading.Thread(target=lambda: result.append(trainer.main(config, stop)), daemon=True)
     thread.start()
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -320,7 +323,7 @@ def test_a_bad_model_is_not_published_and_is_counted(recorded, tmp_path, monkeyp
         sent = send_samples(session, swarm, recorded[:1])
         assert wait_for(lambda: metric("dmpc_trainer_sequences_recorded_total", swarm, source="sample") == sent)
         for k, (fit, reason) in enumerate(((_nan_weights, "nonfinite_weights"), (_nan_loss, "nonfinite_loss")), 1):
-            monkeypatch.setattr(service, "fit_codec", fit)
+            monkeypatch.setattr(live, "fit_codec", fit)
             session.put(keys.train_key(swarm), wire.encode(TrainRequest(codec="shred")))
             assert wait_for(lambda k=k: metric("dmpc_trainer_trainings_total", swarm, outcome="rejected") == k, 30.0)
             assert metric("dmpc_trainer_bundles_rejected_total", swarm, reason=reason) == 1
@@ -332,15 +335,15 @@ def test_a_bad_model_is_not_published_and_is_counted(recorded, tmp_path, monkeyp
 def test_a_version_worse_than_its_parent_is_refused_only_when_asked():
     model = torch.nn.Linear(2, 2)
     losses = {"validation_loss": 0.05, "training_loss": 0.04}
-    trained = service.Trained(model, None, losses, {}, [1.0, 1.0], {}, "", {"parent_validation_loss": 0.01})
-    service.check_trained(trained)  # no ratio: published whatever its parent did
-    service.check_trained(trained, max_loss_ratio=10.0)
-    with pytest.raises(service.Rejected, match="worse_than_parent"):
-        service.check_trained(trained, max_loss_ratio=2.0)
+    trained = Trained(model, None, losses, {}, [1.0, 1.0], {}, "", {"parent_validation_loss": 0.01})
+    check_trained(trained)  # no ratio: published whatever its parent did
+    check_trained(trained, max_loss_ratio=10.0)
+    with pytest.raises(Rejected, match="worse_than_parent"):
+        check_trained(trained, max_loss_ratio=2.0)
     with torch.no_grad():
         model.weight[0, 0] = float("inf")
-    with pytest.raises(service.Rejected) as err:
-        service.check_trained(trained)
+    with pytest.raises(Rejected) as err:
+        check_trained(trained)
     assert err.value.reason == "nonfinite_weights"
 
 
@@ -354,7 +357,7 @@ def test_bad_settings_are_one_line_and_exit_code_2(args, needle, tmp_path, capsy
     if "GARBAGE" in args:
         (tmp_path / "garbage.key").write_text("not a PEM key")
         args = [str(tmp_path / "garbage.key") if a == "GARBAGE" else a for a in args]
-    assert service.cli([*args, "--metrics-port", "0", "--data", str(tmp_path / "data")]) == 2
+    assert trainer.cli([*args, "--metrics-port", "0", "--data", str(tmp_path / "data")]) == 2
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in lines[0]
     assert [f for f, info in CodecTrainerConfig.model_fields.items() if not info.description] == []
@@ -367,7 +370,7 @@ def test_the_command_serves_prometheus_and_stops_cleanly_on_sigterm(recorded, tm
     import urllib.request
 
     port, metrics_port, swarm = _free_port(), _free_port(), "trainer-proc"
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "codec-trainer", "--swarm", swarm, "--mode", "peer",
+    proc = subprocess.Popen([sys.executable, "-m", "commands.cli", "codec-trainer", "--swarm", swarm, "--mode", "peer",
                              "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--metrics-port",
                              str(metrics_port), "--metrics-host", "127.0.0.1", "--data", str(tmp_path / "data"),
                              "--log-level", "warning"], stderr=subprocess.PIPE, text=True)

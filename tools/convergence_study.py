@@ -18,7 +18,7 @@ import numpy as np
 from dmpc.agent import SolverConfig
 from dmpc.closed_loop import simulate
 from dmpc.scenarios import test_scenario
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 T_END_S = {2: 200.0, 3: 200.0, 4: 200.0, 5: 300.0, 6: 450.0}  # the paper's durations
 

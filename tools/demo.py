@@ -14,9 +14,9 @@ import json
 import sys
 from pathlib import Path
 
+from commands.cli import main as dmpc
 from dmpc.codec import CodecError, make_codec
-from services.cli import main as dmpc
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 
 def default_codec() -> str:
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     swarm = not args.in_process
     if swarm:
         try:
-            import services.swarm  # noqa: F401
+            import commands.swarm  # noqa: F401
         except ModuleNotFoundError:
             print("demo: the swarm launcher is not there yet; running in-process", file=sys.stderr)
             swarm = False

@@ -31,6 +31,9 @@ Progress goes to stderr; the last stdout line is one JSON object (images, health
 info_received, panels_with_data, panels, side_door, error_lines, alerts_fired_during_run, alerts_firing_at_end,
 alert, trainer, arm64, fleet, seconds). Exit 1 with the reason when a
 check fails; the containers' last log lines are printed and everything is taken down either way.
+
+Why one module of about 610 lines: it is one run in the six phases above, which share one compose project, its
+credentials and its Prometheus; each phase is a function of its own, and `main` reads in the run's order.
 """
 
 from __future__ import annotations
@@ -50,8 +53,8 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
-from services.dashboard import DASHBOARD, check
-from services.environment import configure_core
+from commands.dashboard import DASHBOARD, check
+from services.common.environment import configure_core
 
 REPO = Path(__file__).resolve().parent.parent
 PROJECT = "dmpc-e2e"
@@ -233,8 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     compose = Compose(env)
     try:
         # The credentials, as `make secrets` makes them: readable by the containers' user (10001).
+        from commands.secure import init
         from dmpc.onnx_codec import default_models_dir
-        from services.secure import init
 
         init("e2e", AGENTS, secrets_dir, ["tls/router:7447", "tls/localhost:7447"], days=2,
              models=default_models_dir(), owner=(10001, 10001))
@@ -495,7 +498,7 @@ def side_door_phase(compose: Compose, secrets_dir: Path) -> dict:
 def identity_config(compose: Compose, secrets_dir: Path, identity: str):
     """Returns the Zenoh client config of one identity of the swarm's credentials, connecting to the compose router's
     published port from this machine."""
-    from services.settings import load_zenoh_config
+    from services.common.settings import load_zenoh_config
 
     port = compose("port", "router", "7447").strip().rsplit(":", 1)[-1]
     conf = load_zenoh_config(secrets_dir / "clients" / f"{identity}.json5")
@@ -507,7 +510,7 @@ def router_refuses(compose: Compose, secrets_dir: Path) -> list[str]:
     """Returns the kinds of client the compose router (its published port) refused; raises E2EError if one got in."""
     import zenoh
 
-    from services.settings import client_config
+    from services.common.settings import client_config
 
     port = compose("port", "router", "7447").strip().rsplit(":", 1)[-1]
     no_cert = identity_config(compose, secrets_dir, "agent-0")
@@ -563,7 +566,7 @@ def fleet_phase(secrets_dir: Path) -> dict:
     """Returns what `dmpc fleet` did with the local engine as the Docker host of a 2-robot secured fleet."""
     log("dmpc fleet: two agents on the local engine (image from a tar, own credentials), a secured sync run, stop")
     image, port = "dmpc-agent:fleet-e2e", 17461
-    dmpc = [sys.executable, "-m", "services.cli"]
+    dmpc = [sys.executable, "-m", "commands.cli"]
     router = subprocess.Popen([*dmpc, "router", "--zenoh-config", str(secrets_dir / "router.json5"),
                                "--listen", f"tls/127.0.0.1:{port}"], cwd=REPO)
     try:

@@ -24,15 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
+from commands.swarm import free_port, start_process, terminate, wait_for_port
 from dmpc.agent import SolverConfig
 from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.scenarios import test_scenario
 from schemas import keys, wire
 from schemas.codec import CodecVersion, TrainRequest
-from services.environment import configure_core
-from services.settings import client_config
-from services.swarm import free_port, start_process, terminate, wait_for_port
+from services.common.environment import configure_core
+from services.common.settings import client_config
 
 SWARM = "study"
 
@@ -61,7 +61,7 @@ def record_and_train(args: argparse.Namespace, out: Path) -> Path:
         procs["codec-server"] = _spawn("codec-server", ["services.codec_server", *bus, "--versions", str(out / "versions")],
                                        logs)
         procs["codec-trainer"] = _spawn("codec-trainer", [
-            "services.codec_trainer.service", *bus, "--codec", "shred", "--data", str(out / "trainer"),
+            "services.codec_trainer", *bus, "--codec", "shred", "--data", str(out / "trainer"),
             "--epochs", str(args.epochs), "--train-seconds", str(args.train_seconds), "--torch-threads", "2",
             "--max-loss-ratio", str(args.max_loss_ratio)], logs)
         for i in range(args.agents):
@@ -101,10 +101,11 @@ def final_values(args: argparse.Namespace, codec) -> list[float]:
 
 def anchored_v1(root: Path) -> Path:
     """Returns the models folder of version 1 with only the trainer's zero anchor applied (no training)."""
+    from training.export import export
+    from training.models import anchor_zero
+
     from dmpc.onnx_codec import default_models_dir
-    from services.codec_trainer.export import export
-    from services.codec_trainer.models import anchor_zero
-    from services.codec_trainer.recover import recover
+    from training.recover import recover
 
     model = recover(default_models_dir() / "shred")
     anchor_zero(model)

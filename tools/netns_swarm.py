@@ -35,6 +35,9 @@ latents (67-71 bytes: 2.1 Mbit/s), headers, state, acknowledgements and republis
 rate. 3 Mbit/s (3.5 kB) is the tighter check, where latents reach 70-80 % and start queueing.
 `--rate off` runs the same namespaces unshaped: the control that separates link effects from CPU
 load (realtime results depend on both; the 1-minute load average is recorded with every run).
+
+Why one module of about 550 lines: a fifth of it is this docstring, and the rest is one experiment (the
+namespaces, the runs across them, their table) that is run and read as one.
 """
 
 from __future__ import annotations
@@ -54,9 +57,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from commands.swarm import REPO, Swarm, SwarmOptions, run_steps, terminate
 from dmpc.formation import DT_S
-from services.environment import configure_core
-from services.swarm import REPO, Swarm, SwarmOptions, run_steps, terminate
+from services.common.environment import configure_core
 
 PREFIX = "dmpcx-"
 SUBNET = "10.77.0"

@@ -27,8 +27,8 @@ import sys
 import time
 from pathlib import Path
 
-from services.environment import configure_core
-from services.swarm import Swarm, SwarmOptions, free_port
+from commands.swarm import Swarm, SwarmOptions, free_port
+from services.common.environment import configure_core
 
 REPO = Path(__file__).resolve().parent.parent
 GUEST_ROUTER = "10.0.2.100:7447"  # the one address the guest can reach (guestfwd to the host's router)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.runs import read_run
+from services.common.runs import read_run
 
 
 def draw_pose_arrows(ax, poses: np.ndarray, color, span_m: float, count: int = 25, **kw) -> None:

@@ -1,6 +1,6 @@
 """Benchmark every installed codec: encode / decode time per message and bytes on the wire.
 
-    python -m services.codec_trainer.bench --calls 2000          # Markdown rows for BENCHMARKS.md
+    python -m training.bench --calls 2000          # Markdown rows for BENCHMARKS.md
 
 Times are the median over `--calls` calls of the codec's public `encode` / `decode` (numpy in,
 numpy out, including normalisation and checks), at batch 1 and batch 7 (= N - 1 peers of N = 8,
@@ -18,7 +18,7 @@ import numpy as np
 from dmpc.codec import CodecError, codec_names, make_codec
 from dmpc.onnx_codec import SCALED_SUFFIX
 from schemas.wire import plan_message_size
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 
 def median_us(fn, calls: int) -> float:
@@ -79,7 +79,7 @@ def targets(decode_us: dict[tuple[str, int], float]) -> list[str]:
         lines.append(f"- {name}: {us:.1f} us at H = 25 = {us / shred:.1f}x SHRED's {shred:.1f} us; "
                      f"target{'s' if len(met) != 1 else ''} met: {', '.join(met) or 'none'}")
     return _titled("Decode at batch 1 against the targets (how the graphs are built and why the relu-FFL decoders "
-                   "stay above 2x: services/codec_trainer/export.py and docs/CODECS.md):", lines)
+                   "stay above 2x: training/export.py and docs/CODECS.md):", lines)
 
 
 # An improved (scaled) codec's decode may cost at most this multiple of its paper codec's (issue 14).
@@ -98,7 +98,7 @@ def variant_ratios(decode_us: dict[tuple[str, int], float]) -> list[str]:
         lines.append(f"- {name}: {us:.1f} us at H = {horizon} = {ratio:.2f}x {paper}'s {base:.1f} us; "
                      f"target {VARIANT_LIMIT}x {'met' if ratio <= VARIANT_LIMIT else 'NOT met'}")
     return _titled("Decode at batch 1 of the scale-equivariant variants against their paper codecs (the same graph "
-                   "and two or three nodes more: services/codec_trainer/export.py):", lines)
+                   "and two or three nodes more: training/export.py):", lines)
 
 
 def _titled(title: str, lines: list[str]) -> list[str]:

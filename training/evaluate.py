@@ -1,10 +1,10 @@
 """Closed-loop test of the codecs (paper section 5): final value function per codec, N and policy.
 
-    python -m services.codec_trainer.evaluate --codecs none,shred,lstm-fflh --agents 2,3,4 --seeds 20
-    python -m services.codec_trainer.evaluate --table          # Markdown tables from the stored runs
-    python -m services.codec_trainer.evaluate --val-mse        # reconstruction MSE on the validation split
-    python -m services.codec_trainer.evaluate --val-mse --relative   # the same, each plan's error / its max |u|
-    python -m services.codec_trainer.evaluate --val-mse --relative --plans build/generalisation/plans-h26-30.npz
+    python -m training.evaluate --codecs none,shred,lstm-fflh --agents 2,3,4 --seeds 20
+    python -m training.evaluate --table          # Markdown tables from the stored runs
+    python -m training.evaluate --val-mse        # reconstruction MSE on the validation split
+    python -m training.evaluate --val-mse --relative   # the same, each plan's error / its max |u|
+    python -m training.evaluate --val-mse --relative --plans build/generalisation/plans-h26-30.npz
 
 Each run is `dmpc.closed_loop.simulate(test_scenario(N, seed), H = 20, p_bar = 3, 200 s, kinematic
 plant, ideal channel)`; results are appended to a JSON-lines file, one line per run, so an
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 RESULTS = Path("build/codec_eval/results.jsonl")
 
@@ -146,9 +146,9 @@ def validation_mse(work: Path, codecs: list[str], count: int = 20_000, relative:
     --horizons 26,...,30`: horizons beyond the training range), per H other than the main one. first_steps: the
     error of the plan's first steps only, u(t..t+first_steps-1 | t), which an LSTM decoder rebuilds last."""
     from dmpc.codec import CodecError, make_codec
-    from services.codec_trainer.config import TrainConfig
-    from services.codec_trainer.record import load
-    from services.codec_trainer.train import codec_data
+    from training.config import TrainConfig
+    from training.record import load
+    from training.train import codec_data
 
     if plans_file is not None:
         plans, _, settings = load(plans_file)

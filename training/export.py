@@ -1,6 +1,6 @@
 """Export a trained torch codec as two ONNX files plus manifest.json, and check parity with torch.
 
-    python -m services.codec_trainer.main train build --quick --out build/models-quick   # runs this
+    dmpc train build --quick --out build/models-quick   # runs this
 
 The graphs are written by hand with `onnx.helper` from the torch weights rather than traced: the
 encoder uses the native ONNX LSTM op (one kernel per layer for the whole sequence). The decoder's
@@ -33,6 +33,10 @@ A scaled variant (`Arch.scaled`) is the same graphs wrapped: the encoder divides
 s = max(max |u|, SCALE_FLOOR) first (Abs, ReduceMax, Max, Div) and appends s to the code (Reshape,
 Concat); the decoder splits s off the 11 numbers and multiplies the output by it (Split and one Mul;
 Unsqueeze too for the LSTM decoders' steps), so its decode pays two or three nodes more.
+
+Why one module of about 590 lines: every graph here is written by hand from the torch weights of models.py, and
+the parity check at the end holds each one to torch; an encoder, its decoders and the check that they agree with
+torch are read together, and a tenth of the module is this docstring.
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from dmpc.onnx_codec import session
 from schemas.codec import WEIGHTS_FILE
-from services.codec_trainer.models import FIXED_HORIZON, LATENT, SCALE_FLOOR, Arch, Codec
+from training.models import FIXED_HORIZON, LATENT, SCALE_FLOOR, Arch, Codec
 
 OPSET = 17
 _ONNX_ACT = {"tanh": "Tanh", "relu": "Relu", "leaky_relu": "LeakyRelu", "identity": None}

@@ -1,11 +1,9 @@
-"""The codec trainer's commands: `dmpc train ...`, `dmpc codecs`, `dmpc codec-server`.
+"""The offline training's command: `dmpc train ...` (record, train, export ONNX, parity).
 
     dmpc train build --quick --out build/models-quick     # record, train, export, parity: about a minute
     dmpc train build --out models                         # the shipped codecs (about an hour on 2 cores)
     dmpc train export --out models                        # re-export ONNX from the last build's checkpoints
     dmpc train weights --models models                    # weights.npz of shipped SHRED and AE, read from their ONNX
-    dmpc codecs --json                                    # what is installed
-    dmpc codec-server --swarm lab --listen tcp/0.0.0.0:7448
 
 Bad input prints one line on stderr and returns 2.
 """
@@ -22,8 +20,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from services.codec_trainer.config import PAPER, SCALED_SUFFIX, BuildConfig, RecordConfig, TrainConfig, paper_scale_config
-from services.environment import configure_core
+from services.common.environment import configure_core
+from training.config import PAPER, SCALED_SUFFIX, BuildConfig, RecordConfig, TrainConfig, paper_scale_config
 
 
 class _UsageError(Exception):
@@ -36,8 +34,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _train_one(job: tuple) -> dict:
-    from services.codec_trainer.record import load, load_seeds
-    from services.codec_trainer.train import train_codec
+    from training.record import load, load_seeds
+    from training.train import train_codec
 
     name, data_path, box_upper, train_config, work = job
     plans, fp, settings = load(Path(data_path))
@@ -46,7 +44,7 @@ def _train_one(job: tuple) -> dict:
 
 
 def _recording(config: BuildConfig) -> Path:
-    from services.codec_trainer.record import record
+    from training.record import record
 
     path = config.work / "plans.npz"
     meta = config.work / "plans.json"
@@ -60,7 +58,7 @@ def _recording(config: BuildConfig) -> Path:
 
 def build(config: BuildConfig) -> dict:
     """Returns {codec: manifest} after recording, training, exporting and parity-checking every codec."""
-    from services.codec_trainer.record import load
+    from training.record import load
 
     started = time.perf_counter()
     config.work.mkdir(parents=True, exist_ok=True)
@@ -108,9 +106,9 @@ def export_all(config: BuildConfig, plans: dict, fp: str, box_upper: list[float]
     """Returns {codec: manifest} exported from <work>/checkpoints into config.out, plus pca10."""
     import torch
 
-    from services.codec_trainer.export import export, export_pca
-    from services.codec_trainer.models import Arch, Codec
-    from services.codec_trainer.train import codec_data, held_out
+    from training.export import export, export_pca
+    from training.models import Arch, Codec
+    from training.train import codec_data, held_out
 
     manifests = {}
     for name in config.train.codecs:
@@ -225,7 +223,7 @@ def train_cli(argv: list[str]) -> int:
             _recording(paper_scale_config(Path("build/models-paper"), Path("build/codec_trainer-paper")))
             return 0
         if args.action == "record":
-            from services.codec_trainer.record import record
+            from training.record import record
 
             horizons = {} if args.horizons is None else {"extra_horizons": _ints(args.horizons, "--horizons")}
             record(RecordConfig(scenarios_main=args.scenarios, scenarios_per_extra_horizon=args.extra, seed=args.seed,
@@ -244,7 +242,7 @@ def train_cli(argv: list[str]) -> int:
     if args.action == "build":
         build(config)
     else:
-        from services.codec_trainer.record import load
+        from training.record import load
 
         path = config.work / "plans.npz"
         if not path.exists():
@@ -262,7 +260,7 @@ def train_cli(argv: list[str]) -> int:
 
 def _weights(models: Path, names: list[str]) -> int:
     from dmpc.onnx_codec import CodecError
-    from services.codec_trainer.recover import recover_into
+    from training.recover import recover_into
 
     failed = 0
     for name in names:
@@ -276,62 +274,6 @@ def _weights(models: Path, names: list[str]) -> int:
               f"({manifest['files']['weights.npz']['bytes']} bytes; exports to the shipped graphs bit for bit)",
               file=sys.stderr)
     return 2 if failed else 0
-
-
-def codecs_parser() -> argparse.ArgumentParser:
-    """Returns the parser of `dmpc codecs`."""
-    p = _Parser(allow_abbrev=False, prog="dmpc codecs", description="list installed codecs")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--models", default=None, help="folder of codec bundles (default: the shipped models/)")
-    p.add_argument("--versions", default=None, help="folder of uploaded versions, as the codec server's --versions")
-    return p
-
-
-def codecs_cli(argv: list[str]) -> int:
-    """Returns the exit code of `dmpc codecs [--json] [--models DIR]`: lists every codec and its state."""
-    try:
-        args = codecs_parser().parse_args(argv)
-    except _UsageError as err:
-        print(str(err), file=sys.stderr)
-        return 2
-    from dmpc.codec import CodecError, codec_names, make_codec
-    from dmpc.onnx_codec import default_models_dir
-    from schemas.codec import BundleError
-    from services.codec_server.store import CodecStore
-
-    try:
-        store = CodecStore(args.models or default_models_dir(), args.versions)
-    except (BundleError, ValueError, OSError) as err:
-        print(f"dmpc codecs: {err}", file=sys.stderr)
-        return 2
-    rows = []
-    for name in codec_names():
-        row: dict = {"name": name, "versions": store.versions(name) or [1], "latest": store.latest(name) or 1}
-        try:
-            codec = make_codec(name, models_dir=Path(args.models) if args.models else None)
-            ok = [k for k in range(1, 129) if codec.supports(k)]
-            h = 20 if 20 in ok else ok[0]
-            row.update(status="ok", latent_size_h20=codec.latent_size(h), latent_dtype=codec.latent_dtype.str,
-                       wire_bytes_h20=codec.latent_size(h) * codec.latent_dtype.itemsize, horizons=[ok[0], ok[-1]])
-            manifest = getattr(codec, "manifest", None)
-            if manifest:
-                row["validation_loss"] = manifest.get("validation_loss")
-        except CodecError as err:
-            row.update(status="unavailable", error=str(err))
-        rows.append(row)
-    if args.json:
-        print(json.dumps(rows, indent=2))
-    else:
-        for r in rows:
-            if r["status"] == "ok":
-                lo, hi = r["horizons"]
-                val = f" val MSE {r['validation_loss']:.2e}" if r.get("validation_loss") is not None else ""
-                versions = ",".join(map(str, r["versions"]))
-                print(f"{r['name']:12s} latent {r['latent_size_h20']:3d} x {r['latent_dtype']} = {r['wire_bytes_h20']:4d} B"
-                      f" at H=20, H {lo}..{hi}{val}, versions {versions}")
-            else:
-                print(f"{r['name']:12s} unavailable: {r['error']}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The paper's six codecs as torch modules (section 3, DESIGN section 5); shapes in comments.
 
-    python -m services.codec_trainer.models      # prints each codec's parameter count and a round trip shape
+    python -m training.models      # prints each codec's parameter count and a round trip shape
 
 Every model maps normalised plans (B, H, 2) to a latent (B, 10) and back. A scale-equivariant variant
 (`Arch.scaled`, codec name `<name>-s`, issue 14) sends one more number, the plan's scale s = max |u| (the
@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from services.codec_trainer.config import NAMES, SCALED_SUFFIX
+from training.config import NAMES, SCALED_SUFFIX
 
 LATENT = 10
 # Below this scale a plan is the zero plan: it is divided by SCALE_FLOOR instead (and rebuilt times s, about 0).

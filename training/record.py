@@ -1,6 +1,6 @@
 """Record the training data of the paper's section 4: agent 0's candidates u^[p](.|t), p = 0..p_bar.
 
-    python -m services.codec_trainer.record --scenarios 8 --out build/codec_trainer/plans.npz
+    python -m training.record --scenarios 8 --out build/codec_trainer/plans.npz
 
 N = 2 training scenarios (start centre in [-10, 10) m, goal at the origin, 50 s) run through the
 core's batched closed loop (dmpc.batch, up to BATCH_SCENARIOS scenarios of one H in lockstep: the same plans
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.codec_trainer.config import RecordConfig
-from services.environment import configure_core
+from services.common.environment import configure_core
+from training.config import RecordConfig
 
 BATCH_SCENARIOS = 50  # scenarios of one H run in lockstep by the batched engine (dmpc.batch): a kill costs one batch
 

@@ -24,8 +24,8 @@ import torch
 from onnx import numpy_helper
 
 from dmpc.onnx_codec import CodecError
-from services.codec_trainer.export import decoder_model, encoder_model, write_weights
-from services.codec_trainer.models import FIXED_HORIZON, Arch, Codec
+from training.export import decoder_model, encoder_model, write_weights
+from training.models import FIXED_HORIZON, Arch, Codec
 
 RECOVERABLE = FIXED_HORIZON
 

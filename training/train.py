@@ -22,8 +22,8 @@ import numpy as np
 import optuna
 import torch
 
-from services.codec_trainer.config import TrainConfig
-from services.codec_trainer.models import FIXED_HORIZON, Arch, Codec, parse_name
+from training.config import TrainConfig
+from training.models import FIXED_HORIZON, Arch, Codec, parse_name
 
 Split = dict[int, np.ndarray]
 
@@ -323,7 +323,7 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
 
 def paper_table_params(name: str) -> dict:
     """Returns the paper's Table settings of a paper codec (config.PAPER_TABLE), with what the paper leaves open."""
-    from services.codec_trainer.config import PAPER_LR, PAPER_TABLE
+    from training.config import PAPER_LR, PAPER_TABLE
 
     table = PAPER_TABLE[name]
     open_ = {"lr": f"{PAPER_LR:g} (the paper's grid: 1e-3, 1e-2)"}

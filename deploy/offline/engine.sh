@@ -101,7 +101,7 @@ daemon() {
     exit 1
 }
 
-# The oldest engine and compose that run compose.yaml and its overrides (README, "Engines"; services/fleet.py holds
+# The oldest engine and compose that run compose.yaml and its overrides (README, "Engines"; commands/fleet.py holds
 # the same engine minimum for `dmpc fleet`): Engine 20.10 (API 1.41) was tried here with our files; the offline and
 # insecure overrides use the merge tags !reset and !override, which Compose reads from 2.24.4 on.
 MIN_ENGINE_API=1.41

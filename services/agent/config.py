@@ -11,7 +11,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from schemas import keys
-from services.settings import ConnectionSettings
+from services.common.settings import ConnectionSettings
 
 
 class AgentConfig(ConnectionSettings):

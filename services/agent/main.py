@@ -9,11 +9,16 @@ best information (`Inbox`) -> combine; then publish input/<i> and stats/<i>. Tim
 - sync: wait until every live peer's plan of iteration p is there, or `sync_timeout_s`.
 - realtime: iteration p of step t ends at tick + (p + 1) (dt - guard) / p_bar; at half of that
   budget, if a plan is missing, republish the own plan once; at the deadline go on with what is there.
-Zenoh callbacks only queue the samples (services.node); decoding and solving happen on the main thread.
+Zenoh callbacks only queue the samples (services.common.node); decoding and solving happen on the main thread.
 A plan message is validated when it is handled and its payload decoded when the wait ends, with every
 other payload of that wait in one batch (a batch size is used only once it has decoded bit for bit as
 one at a time, so the numbers are those of `dmpc simulate`). Before it announces itself the agent plays
 one throwaway iteration (`warm_up`), and its Zenoh runtimes share one thread (`ZENOH_RUNTIME`).
+
+Why one module of about 560 lines: `AgentNode` is one state machine. The run, its steps and iterations, the
+waits, the batched decoding and the codec switch at a run boundary share its state, and a step reads best top
+to bottom. What stands alone is beside it: where the codec comes from (codec.py), best information (inbox.py)
+and the metrics (telemetry.py).
 """
 
 from __future__ import annotations
@@ -21,30 +26,28 @@ from __future__ import annotations
 import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from dmpc.agent import Agent, SolverConfig
-from dmpc.codec import Codec, CodecError, make_codec
+from dmpc.codec import Codec, CodecError
 from dmpc.formation import InputBox
-from dmpc.onnx_codec import default_models_dir
 from dmpc.problem import FormationProblem, warm_up
 from schemas import keys, wire
-from schemas.codec import SIGNATURE_FILE, BundleError, CodecVersion, PlanSample, manifest_version, unpack_bundle, verify_manifest
-from schemas.messages import MAX_PAYLOAD_BYTES, AgentStats, Input, RunControl, State
+from schemas.codec import BundleError, CodecVersion, PlanSample
+from schemas.messages import AgentStats, Input, RunControl, State
 from services.agent import telemetry as tm
+from services.agent.codec import CodecRefused, codec_version, fetch_codec, load_codec, unfit
 from services.agent.config import AgentConfig
 from services.agent.inbox import OUTCOMES, Inbox
-from services.node import Event, Node, Presence, Received
-from services.settings import log_dropped, run_cli, service_session
+from services.common.node import Event, Node, Presence, Received
+from services.common.settings import log_dropped, run_cli, service_session
 
 BOX_SLACK = 2.0  # a decoded plan beyond twice the input box is hostile, not a codec error
 MAX_RUN_QUERIES = 100  # states of unknown runs we ask the simulator about (bounded: states can be forged)
@@ -69,79 +72,6 @@ class StepTimes:
 def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
     """Returns whether two decoded plans (or refusals, None) are equal bit for bit."""
     return (a is None and b is None) or (a is not None and b is not None and a.tobytes() == b.tobytes())
-
-
-class CodecRefused(Exception):
-    """No codec bundle signed by the swarm's key: the agent cannot run (exit code 2)."""
-
-
-def codec_version(codec: Codec) -> int:
-    """Returns the version of a codec's bundle (1 for bundles from before versions and codecs without a bundle)."""
-    return manifest_version(getattr(codec, "manifest", None) or {})
-
-
-def unfit(codec: Codec, horizon: int) -> str | None:
-    """Returns why an agent of horizon H cannot run the codec, or None when it can."""
-    if not codec.supports(horizon):
-        return f"codec {codec.name} does not support horizon {horizon}"
-    if codec.latent_size(horizon) * codec.latent_dtype.itemsize > MAX_PAYLOAD_BYTES:
-        return f"codec {codec.name}'s latent at horizon {horizon} exceeds a plan message"
-    return None
-
-
-def load_codec(config: AgentConfig, session: zenoh.Session, log) -> Codec:
-    """Returns the codec: the bundle from dmpc/<swarm>/codec/<name>[@<version>] if served, else the local models/.
-
-    With --codec-public-key, a bundle (served or local) must carry the swarm's signature of its manifest;
-    a refused one is counted (dmpc_codec_bundles_refused_total) and logged, and with none left CodecRefused.
-    A pinned version (`--codec shred@2`) is taken from the codec server or from a local bundle of that version."""
-    name, pinned = keys.codec_ref(config.codec)
-    local = Path(config.models) if config.models else None
-    public_key = config.codec_public_key.read_bytes() if config.codec_public_key else None
-    ids = (config.swarm, name, str(config.agent_id))
-    if name != "none" and config.codec_query_timeout_s > 0:
-        try:
-            fetched = fetch_codec(session, config.swarm, name, pinned, config.codec_query_timeout_s, public_key)
-            if fetched is not None:
-                log.info("codec %s@%d fetched from %s%s", name, codec_version(fetched),
-                         keys.codec_key(config.swarm, name, pinned), ", signature verified" if public_key else "")
-                return fetched
-        except BundleError as err:
-            tm.CODEC_BUNDLES_REFUSED.labels(*ids, "served").inc()
-            log.warning("codec %s from the queryable refused (%s); trying local models", config.codec, err)
-        except (CodecError, ImportError, ValueError, OSError) as err:
-            log.warning("codec %s from the queryable unusable (%s); using local models", config.codec, err)
-    folder = (local or default_models_dir()) / name
-    if public_key is not None and (folder / "manifest.json").exists():  # a learned codec's files: check them
-        sig = folder / SIGNATURE_FILE
-        try:
-            verify_manifest((folder / "manifest.json").read_text(), sig.read_bytes() if sig.exists() else b"", public_key)
-        except BundleError as err:
-            tm.CODEC_BUNDLES_REFUSED.labels(*ids, "local").inc()
-            raise CodecRefused(f"codec {config.codec}: local bundle {folder} refused ({err}); sign it with "
-                               "`dmpc secure sign-codecs` or serve a signed one") from None
-    elif public_key is None and (folder / "manifest.json").exists():
-        log.warning("codec %s: bundle signatures not checked (no --codec-public-key)", name)
-    codec = make_codec(name, InputBox(), local)
-    if pinned is not None and codec_version(codec) != pinned:
-        raise CodecError(f"codec {config.codec}: not served, and the local bundle is version {codec_version(codec)}")
-    return codec
-
-
-def fetch_codec(session: zenoh.Session, swarm: str, name: str, version: int | None, timeout_s: float,
-                public_key: bytes | None) -> Codec | None:
-    """Returns the codec of the first bundle the codec server answers codec/<name>[@<version>] with (verified,
-    given the key; of that version, when asked for one), or None when nothing answers."""
-    for reply in session.get(keys.codec_key(swarm, name, version), timeout=timeout_s):
-        if reply.ok is None:
-            continue
-        root = Path(tempfile.mkdtemp(prefix="dmpc-codec-"))
-        (root / name).mkdir()
-        served = manifest_version(unpack_bundle(reply.ok.payload.to_bytes(), root / name, public_key))
-        if version is not None and served != version:
-            raise BundleError(f"asked for {name}@{version}, the server answered version {served}")
-        return make_codec(name, InputBox(), root)
-    return None
 
 
 class AgentNode(Node):
@@ -193,7 +123,7 @@ class AgentNode(Node):
         self.subscribe("run", keys.run_key(swarm))
         self.watch_alive(keys.alive_key(swarm, "agent"))
 
-    # --- events, on the main thread (services.node.Node.wait) ---
+    # --- events, on the main thread (services.common.node.Node.wait) ---
     def overflow(self, topic: str) -> None:
         tm.INVALID_MESSAGES.labels(*self.ids, "overflow").inc()
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pydantic import Field, field_validator
 
-from services.settings import ConnectionSettings
+from services.common.settings import ConnectionSettings
 
 
 class CodecServerConfig(ConnectionSettings):

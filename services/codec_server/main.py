@@ -26,8 +26,8 @@ from schemas import keys, wire
 from schemas.codec import BundleError
 from services.codec_server.config import CodecServerConfig
 from services.codec_server.store import CodecStore
-from services.node import Event, Node, Received
-from services.settings import run_cli, service_session
+from services.common.node import Event, Node, Received
+from services.common.settings import run_cli, service_session
 
 UPLOADS = Counter("dmpc_codec_uploads_total", "Codec versions uploaded to the codec server, by result",
                   ["swarm", "codec", "result"])

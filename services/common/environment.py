@@ -2,7 +2,7 @@
 
     DMPC_CACHE_DIR=/var/cache/dmpc DMPC_JIT=1 dmpc simulate --agents 4
 
-dmpc/ reads no environment variable: `dmpc` (services.cli), every service's `run_cli`, the offline
+dmpc/ reads no environment variable: `dmpc` (commands.cli), every service's `run_cli`, the offline
 tools' mains, the reproduction's worker processes and the tests call `configure_core()`.
 """
 

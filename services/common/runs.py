@@ -24,7 +24,7 @@ from dmpc.closed_loop import SimulationResult, simulate
 from dmpc.codec import CodecError, make_codec
 from dmpc.formation import DT_S
 from dmpc.scenarios import make_scenario
-from services.errors import UsageError
+from services.common.errors import UsageError
 
 TRAJECTORY_HEADER = ["step", "time", "agent", "x", "y", "theta", "v", "omega", "value"]
 

@@ -26,7 +26,7 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from schemas.keys import check_name
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 S = TypeVar("S", bound="ConnectionSettings")
 Endpoints = Annotated[list[str], NoDecode]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pydantic import Field
 
-from services.settings import ConnectionSettings
+from services.common.settings import ConnectionSettings
 
 
 class MetricsConfig(ConnectionSettings):

@@ -6,7 +6,7 @@
 Subscribes to `run`, `stats/*` and the liveliness tokens `alive/**`. Each run's record goes to
 <out>/<run_id>/ (or <out>/ with --flat): see services/metrics/record.py. Malformed messages are
 counted (`dmpc_swarm_invalid_messages_total`) and dropped. Zenoh callbacks only queue the samples
-(services.node); decoding, validation and the records happen on the main thread, in `serve`.
+(services.common.node); decoding, validation and the records happen on the main thread, in `serve`.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ from prometheus_client import Counter, Gauge
 
 from schemas import keys, wire
 from schemas.messages import AgentStats, RunControl, StepRecord
+from services.common.node import MAX_QUEUED, Event, Node, Presence, Received
+from services.common.settings import log_dropped, run_cli, service_session
 from services.metrics.config import MetricsConfig
 from services.metrics.record import RunRecord
-from services.node import MAX_QUEUED, Event, Node, Presence, Received
-from services.settings import log_dropped, run_cli, service_session
 
 STATS_GRACE_S = 1.0  # after the stop message, wait this long for the agents' last statistics
 STOP_POLL_S = 0.1  # serve looks at the stop flag and the grace periods at least this often
@@ -68,7 +68,7 @@ class MetricsNode(Node):
         self.subscribe("stats", keys.stats_key(swarm))  # the agents' AgentStats and the simulator's StepRecord
         self.watch_alive(keys.alive_key(swarm, "agent"))
 
-    # --- events, on the main thread (services.node.Node.wait) ---
+    # --- events, on the main thread (services.common.node.Node.wait) ---
     def overflow(self, topic: str) -> None:
         SWARM_INVALID.labels(*self.ids, "overflow").inc()
 

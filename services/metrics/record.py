@@ -22,7 +22,7 @@ from dmpc.exchange import Outcomes
 from dmpc.formation import DT_S
 from dmpc.scenarios import Scenario
 from schemas.messages import AgentStats, RunControl, StepRecord
-from services.runs import TRAJECTORY_HEADER, summary_dict
+from services.common.runs import TRAJECTORY_HEADER, summary_dict
 
 # A step line is written once this many later steps have come: an agent's statistics that lag the
 # simulator's step record by up to this many steps (2 s at dt = 0.25 s, e.g. on a loaded machine) still

@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from services.settings import ConnectionSettings
+from services.common.settings import ConnectionSettings
 
 
 class SimulatorConfig(ConnectionSettings):

@@ -10,7 +10,7 @@ applies them to the plant and publishes the step record on `stats/simulator`. Ti
   every `RESEND_S` while waiting, `sync_timeout_s` at most).
 - realtime: a tick every dt on the wall clock; an agent whose input missed the tick keeps its
   previous input (zero before the first), an agent that vanished gets zero.
-Zenoh callbacks only queue the samples (services.node); inputs are decoded and checked on the main
+Zenoh callbacks only queue the samples (services.common.node); inputs are decoded and checked on the main
 thread, and a malformed one is counted (`invalid_inputs`) and dropped.
 """
 
@@ -31,8 +31,8 @@ from dmpc.plant import make_plant
 from dmpc.scenarios import make_scenario
 from schemas import keys, wire
 from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
-from services.node import MAX_QUEUED, Event, Node, Presence, Received
-from services.settings import log_dropped, run_cli, service_session
+from services.common.node import MAX_QUEUED, Event, Node, Presence, Received
+from services.common.settings import log_dropped, run_cli, service_session
 from services.simulator.config import SimulatorConfig
 
 RESEND_S = 2.0
@@ -70,7 +70,7 @@ class SimulatorNode(Node):
         if current is not None:
             query.reply(keys.run_key(self.config.swarm), wire.encode(current))
 
-    # --- events, on the main thread (services.node.Node.wait) ---
+    # --- events, on the main thread (services.common.node.Node.wait) ---
     def overflow(self, topic: str) -> None:
         with self._overflow_lock:
             self.overflowed += 1

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from commands.swarm import Swarm, SwarmOptions
 from dmpc.agent import SolverConfig
 from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.scenarios import test_scenario
-from services.environment import configure_core
-from services.swarm import Swarm, SwarmOptions
+from services.common.environment import configure_core
 
 
 def in_process_us(agents: int, horizon: int, iterations: int, duration_s: float, codec_name: str, seed: int) -> float:

@@ -34,7 +34,7 @@ from dmpc.formation import DT_S
 from dmpc.plant import make_plant
 from dmpc.problem import FormationProblem, Kernels, kernel_instructions
 from dmpc.scenarios import test_scenario
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 SIZES = [(2, 20), (4, 20), (6, 20), (8, 20), (16, 20), (8, 25)]  # (N, H); N = 8, H = 25: the target
 CATEGORIES = {"derivatives": ("others_", "batch_own_derivs_"), "line search": ("own_value_", "own_trials_"),

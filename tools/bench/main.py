@@ -26,7 +26,7 @@ from dmpc.closed_loop import simulate
 from dmpc.plant import KinematicPlant
 from dmpc.problem import FormationProblem
 from dmpc.scenarios import test_scenario
-from services.environment import configure_core
+from services.common.environment import configure_core
 
 ROOT = Path(__file__).resolve().parents[2]
 COMMAND = "make bench  (python -m tools.bench.main)"
@@ -95,7 +95,7 @@ SCRIPT_SECTIONS = [  # (heading, explanation, command): scripts that print Markd
     ("Codecs: encode and decode time per message, wire bytes",
      "onnxruntime, one thread, no spinning; medians; B=7 is one call for N - 1 = 7 peers, per message. "
      "Targets: every LSTM decoder at most 2x SHRED's FNN decoder and at most 100 us at H = 25.",
-     ["-m", "services.codec_trainer.bench", "--calls", "{calls}"]),
+     ["-m", "training.bench", "--calls", "{calls}"]),
     ("Swarm: wire bytes and plan latency through the Zenoh router",
      "Two Zenoh sessions in one process (same clock) through a router process on loopback; latency "
      "includes encode and decode.",

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from commands.secure import init
+from commands.swarm import REPO, Swarm, SwarmOptions, free_port, wait_for_port
 from dmpc.codec import make_codec
-from services.environment import configure_core
-from services.secure import init
-from services.settings import client_config, load_zenoh_config
-from services.swarm import REPO, Swarm, SwarmOptions, free_port, wait_for_port
+from services.common.environment import configure_core
+from services.common.settings import client_config, load_zenoh_config
 from tools.bench.swarm import latency_s
 
 

@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from commands.swarm import REPO, free_port, wait_for_port
 from dmpc.codec import CodecError, codec_names, make_codec
 from schemas import keys, wire
 from schemas.messages import Plan
-from services.environment import configure_core
-from services.settings import client_config
-from services.swarm import REPO, free_port, wait_for_port
+from services.common.environment import configure_core
+from services.common.settings import client_config
 
 
 def loadable_codecs(models: Path | None = None) -> list:

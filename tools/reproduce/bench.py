@@ -23,7 +23,7 @@ from dmpc.closed_loop import simulate
 from dmpc.codec import make_codec
 from dmpc.problem import warm_up
 from dmpc.scenarios import test_scenario
-from services.environment import configure_core
+from services.common.environment import configure_core
 from tools.reproduce.main import (
     ROOT,
     T_END_S,

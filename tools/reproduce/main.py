@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from dmpc.onnx_codec import SCALED_SUFFIX
-from services.environment import configure_core
-from services.errors import UsageError
-from services.runs import Progress
+from services.common.environment import configure_core
+from services.common.errors import UsageError
+from services.common.runs import Progress
 from tools.reproduce.figures import cdf_figure, channel_figure, value_figure
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -155,7 +155,7 @@ def _runtime(job: Job):
     """Returns (codec, plan bytes, solver settings) of a job; the codec is loaded once per worker process."""
     from dmpc.agent import SolverConfig
     from dmpc.codec import make_codec
-    from services.runs import plan_bytes
+    from services.common.runs import plan_bytes
 
     if job.codec not in _CODEC_CACHE:
         _CODEC_CACHE[job.codec] = make_codec(job.codec)

@@ -527,7 +527,7 @@ def figure_traces(out_dir: Path, workers: int, runs: tuple[FigureRuns, ...] = FI
                   ) -> dict[str, list[paper.Trace]]:
     """Returns {figure runs' name: traces}, running only the codecs' runs not kept in out_dir yet (costliest first,
     on `workers` processes)."""
-    from services.environment import configure_core
+    from services.common.environment import configure_core
 
     traces: dict[str, list[paper.Trace]] = {r.name: [] for r in runs}
     todo = []

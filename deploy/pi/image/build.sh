@@ -169,7 +169,7 @@ t0=$SECONDS
 load_stage "$venv_tar"
 app=$root/opt/dmpc/app
 mkdir -p "$app"
-cp -r pyproject.toml README.md dmpc schemas services models "$app/"
+cp -r pyproject.toml README.md dmpc schemas services commands training models "$app/"
 mkdir -p "$app/tools" && cp tools/__init__.py "$app/tools/"  # a package of pyproject's list; the runtime never loads it
 find "$app" -name __pycache__ -prune -exec rm -rf {} +
 mount_chroot
