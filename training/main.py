@@ -37,23 +37,67 @@ def _train_one(job: tuple) -> dict:
     from training.record import load, load_seeds
     from training.train import train_codec
 
-    name, data_path, box_upper, train_config, work = job
+    name, data_path, box_upper, train_config, work, known_as = job
     plans, fp, settings = load(Path(data_path))
     seeds = load_seeds(Path(data_path)) if train_config.stitch_to else None  # only stitching reads them
-    return train_codec(name, plans, fp, box_upper, train_config, Path(work), seeds, int(settings.get("iterations", 3)) + 1)
+    return train_codec(name, plans, known_as, box_upper, train_config, Path(work), seeds,
+                       int(settings.get("iterations", 3)) + 1, recording=fp)
 
 
 def _recording(config: BuildConfig) -> Path:
+    """Returns the work folder's recording, made when missing or of other settings. plans.json names it and keeps
+    the recordings made for this folder before (`earlier`, newest first), so that `data_id` can tell a recording
+    made again of the same settings."""
     from training.record import record
 
     path = config.work / "plans.npz"
     meta = config.work / "plans.json"
-    if path.exists() and meta.exists() and json.loads(meta.read_text()).get("settings") == config.record.settings():
+    old = _read_json(meta)
+    if path.exists() and old.get("settings") == config.record.settings():
         print(f"record: reusing {path}", file=sys.stderr)
         return path
     info = record(config.record, path)
-    meta.write_text(json.dumps({"settings": config.record.settings(), **info}, indent=2))
+    earlier = ([{k: old[k] for k in ("settings", "fingerprint") if k in old}] + old.get("earlier", [])) if old else []
+    meta.write_text(json.dumps({"settings": config.record.settings(), **info, "earlier": earlier}, indent=2))
     return path
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def data_id(work: Path, fingerprint: str, settings: dict) -> str:
+    """Returns what the trainings of `work` know its recording by: the fingerprint of the first recording of the same
+    settings made for this folder (plans.json), else `fingerprint`. A recording made again on a fresh clone, on
+    another kind of machine or by a faster core rounds differently: the same settings and the same kind of data, other
+    bits. Its trainings go on from their checkpoints in git instead of starting again (issue 26); each training record
+    also names the recording it last trained on (`recording_fingerprint`)."""
+    meta = _read_json(work / "plans.json")
+    entries = [*reversed(meta.get("earlier", [])), meta] if isinstance(meta.get("earlier", []), list) else [meta]
+    same = [e["fingerprint"] for e in entries if isinstance(e, dict) and e.get("settings") == settings
+            and isinstance(e.get("fingerprint"), str)]
+    return same[0] if same and fingerprint in same else fingerprint
+
+
+def progress(work: Path, codecs: list[str], max_epochs: int) -> list[str]:
+    """Returns one line per codec: how far its training in `work` is (from its training record)."""
+    lines = []
+    for name in codecs:
+        record = _read_json(work / "checkpoints" / f"{name}.json")
+        training = record.get("training", {}) if isinstance(record.get("training"), dict) else {}
+        partial = (work / "checkpoints" / f"{name}.partial.pt").exists()
+        if not training:
+            lines.append(f"{name}: {'started, no sitting finished yet' if partial else 'not started'}")
+            continue
+        stopped = training.get("stopped")
+        state = "goes on next sitting" if stopped == "time_box" and partial else f"done ({stopped})"
+        lines.append(f"{name}: {training.get('epochs')} of {training.get('max_epochs', max_epochs)} epochs, validation "
+                     f"MSE {record.get('validation_loss', float('nan')):.3e}, {state}")
+    return lines
 
 
 def build(config: BuildConfig) -> dict:
@@ -63,7 +107,13 @@ def build(config: BuildConfig) -> dict:
     started = time.perf_counter()
     config.work.mkdir(parents=True, exist_ok=True)
     data_path = _recording(config)
-    plans, fp, _ = load(data_path)
+    plans, fp, settings = load(data_path)
+    known_as = data_id(config.work, fp, settings)
+    if known_as != fp:
+        print(f"record: {fp[:12]} is a recording made again of {known_as[:12]}'s settings: its trainings go on",
+              file=sys.stderr)
+    for line in progress(config.work, list(config.train.codecs), config.train.max_epochs):
+        print(f"progress: {line}", file=sys.stderr)
     box_upper = [1.0, 1.0]  # the default input box; learned codecs see plans / box (dmpc.codec.normalise)
     todo = []
     for name in config.train.codecs:
@@ -71,13 +121,13 @@ def build(config: BuildConfig) -> dict:
         record = json.loads(done.read_text()) if done.exists() else {}
         unfinished = (record.get("training", {}).get("stopped") == "time_box"
                       and (config.work / "checkpoints" / f"{name}.partial.pt").exists())
-        if record.get("data_fingerprint") == fp and not config.quick and not unfinished:
+        if record.get("data_fingerprint") == known_as and not config.quick and not unfinished:
             print(f"{name}: reusing checkpoint {done}", file=sys.stderr)
             continue
         if unfinished:  # its last sitting hit the time box: go on after its last epoch
             print(f"{name}: resuming its training (stopped by the time box after {record['training']['epochs']} "
                   "epochs)", file=sys.stderr)
-        todo.append((name, str(data_path), box_upper, config.train, str(config.work)))
+        todo.append((name, str(data_path), box_upper, config.train, str(config.work), known_as))
     # The slow LSTM-decoded codecs first, so the two workers finish together.
     todo.sort(key=lambda j: j[0].removesuffix(SCALED_SUFFIX) in ("shred", "ae"))
     if todo:

@@ -274,8 +274,11 @@ def search(name: str, data: Data, config: TrainConfig, work: Path, log=sys.stder
 
 
 def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_upper: list[float], config: TrainConfig,
-                work: Path, seeds: dict[int, np.ndarray] | None = None, candidates: int = 4) -> dict:
-    """Returns the training record of one codec; its best weights go to <work>/checkpoints/<name>.pt."""
+                work: Path, seeds: dict[int, np.ndarray] | None = None, candidates: int = 4,
+                recording: str | None = None) -> dict:
+    """Returns the training record of one codec; its best weights go to <work>/checkpoints/<name>.pt. `fingerprint`
+    is what the work folder knows the data by (training.main.data_id), `recording` the recording's own fingerprint
+    when it was made again (default: the same)."""
     torch.set_num_threads(1)
     log = sys.stderr
     data = codec_data(name, plans, box_upper, config, seeds, candidates)
@@ -304,7 +307,7 @@ def train_codec(name: str, plans: dict[int, np.ndarray], fingerprint: str, box_u
     # trains on, and stops early by, its relative error (training.validation_loss).
     record = {
         "arch": arch.to_dict(), "validation_loss": evaluate(model, data.val, objective=False), "horizons": horizons,
-        "data_fingerprint": fingerprint, "box_upper": list(box_upper),
+        "data_fingerprint": fingerprint, "recording_fingerprint": recording or fingerprint, "box_upper": list(box_upper),
         "training": {**res, "objective": "relative" if arch.scaled else "mse", "lr": params["lr"], "batch": params["batch"],
                      "search_trials": params.get("search_trials", 0), "search_best": params.get("search_best"),
                      "settings_from": params.get("settings_from", "search"), "stitched_horizons": stitched,
