@@ -33,8 +33,8 @@ FRONT_DOOR = "commands.cli"  # `dmpc plot` and `dmpc reproduce` reach into tools
 TRAINER = "services.codec_trainer"
 LONG_LINES = 500
 LONG_REASON = "Why one module"  # the docstring's paragraph of a module over LONG_LINES lines
-# Long modules of work that was under way beside issue 29 (tools/reproduce/ being reshaped, tools/soak.py being
-# written): it left them to that work. Drop an entry once its modules say why or are split.
+# Long modules still to split (issue 29): tools/reproduce/report.py (788 lines: docs/RESULTS.md and the paper's
+# figures of single runs, two things) and figures.py (513); tools/soak.py is the soak's work in progress.
 LONG_PENDING = ("tools.reproduce", "tools.soak")
 
 
@@ -158,7 +158,7 @@ SERVICE_FOLDERS = sorted(p.name for p in (ROOT / "services").iterdir() if (p / "
 
 
 def test_services_holds_the_service_folders_their_common_part_and_nothing_else():
-    assert SERVICE_FOLDERS == ["agent", "codec_server", "codec_trainer", "metrics", "router", "simulator"]
+    assert SERVICE_FOLDERS == ["agent", "codec_server", "codec_trainer", "metrics", "ros2_bridge", "router", "simulator"]
     loose = sorted(f"services.{p.stem}" for p in (ROOT / "services").glob("*.py") if p.name != "__init__.py")
     assert not loose, f"modules beside the service folders: {loose}"
 
