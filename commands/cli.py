@@ -27,6 +27,7 @@ SERVICE_COMMANDS = {
     "metrics": ("services.metrics.main", "cli", "run the metrics service (Prometheus, run records)"),
     "codec-server": ("services.codec_server.main", "cli", "serve codec bundles on Zenoh"),
     "codec-trainer": ("services.codec_trainer.main", "cli", "the live codec trainer: learns from the swarm's plans, publishes new codec versions"),  # noqa: E501
+    "ros2-bridge": ("services.ros2_bridge.main", "cli", "mirror the swarm's poses and inputs onto ROS 2 topics (rmw_zenoh)"),
     "codecs": ("commands.codecs", "main", "list installed codecs"),
     "train": ("training.main", "train_cli", "record data, train and export codecs"),
     "router": ("services.router.main", "cli", "run a Zenoh router (a Python process; any Zenoh config file)"),

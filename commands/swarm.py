@@ -115,6 +115,7 @@ class SwarmOptions:
     trainer: bool = False  # with a codec server (versions in <out>/codec-versions) and the live codec trainer
     sample_every: int = 10  # with the trainer: one raw plan in this many goes to it
     external_agents: tuple[int, ...] = ()  # agent ids not started here: they join from elsewhere (a Pi, a VM)
+    ros2: bool = False  # with the ROS 2 bridge (its distro and domain: DMPC_ROS_DISTRO, DMPC_ROS_DOMAIN)
 
 
 class Swarm:
@@ -180,6 +181,8 @@ class Swarm:
         self._spawn("metrics", ["-m", "services.metrics", *self.connection("metrics"), "--out", str(self.out.resolve()),
                                 *(["--flat"] if o.runs == 1 else []), "--runs", runs,
                                 "--metrics-port", str(self.metrics_port), "--metrics-host", "127.0.0.1"])
+        if o.ros2:  # before the agents: the simulator's first state has someone to mirror it
+            self._spawn("ros2-bridge", ["-m", "services.ros2_bridge", *self.connection("ros2-bridge"), "--metrics-port", "0"])
         if o.trainer:
             models = ["--models", str(Path(o.models).resolve())] if o.models else []
             self._spawn("codec-server", ["-m", "services.codec_server", *self.connection("codec-server"),
@@ -330,7 +333,7 @@ def options_from_args(args: argparse.Namespace) -> SwarmOptions:
                         models=args.models, mode=args.timing, out=out, metrics=not args.no_metrics,
                         sync_timeout_s=args.sync_timeout_s, log_level=args.log_level,
                         secure=Path(args.secure) if args.secure else None, runs=args.runs, trainer=args.trainer,
-                        sample_every=args.sample_every, external_agents=external)
+                        sample_every=args.sample_every, external_agents=external, ros2=args.ros2)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -356,6 +359,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--external-agents", type=int, nargs="+", default=None, metavar="ID",
                    help="agents not started here: they join from elsewhere through the loopback router (a VM's "
                         "forwarded port, an ssh tunnel from a Pi); the swarm prints the flags they need")
+    p.add_argument("--ros2", action="store_true",
+                   help="also run the ROS 2 bridge (`dmpc ros2-bridge`; DMPC_ROS_DISTRO and DMPC_ROS_DOMAIN choose "
+                        "the distro and domain, default jazzy and 0); see docs/ROS2.md")
     p.add_argument("--secure", default=None, metavar="DIR",
                    help="credentials of `dmpc secure init` (TLS, passwords, access control; its swarm name and N). "
                         "Without it the bus is plain TCP on loopback, and the launcher says so")

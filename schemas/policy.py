@@ -19,6 +19,11 @@ without the password, is nothing. What each may do, in Zenoh's terms (flows are 
 | codec-trainer | codec-upload/* | everything (sample/* is for it alone) | codec/*, codec-version/* | - | alive/codec-trainer/0 |
 | launcher | train | stats/simulator | - | - | watches alive/** (`dmpc swarm`) |
 | monitor | nothing | - | - | - | watches alive/** (health checks) |
+| ros2-bridge | <domain>/<swarm>/**, <domain>/tf/** | state, input/*, run | run | - | @ros2_lv/<domain>/** |
+
+The ROS 2 bridge puts ROS 2 data keys (schemas/ros2.py: `<domain>/<topic>/<type>/<hash>`) of the ROS domain
+`ros_domain` only, under its swarm's namespace and /tf, and declares tokens under `@ros2_lv/<domain>/`; it also
+learns which of those keys ROS subscribers want (egress declare_subscriber), as every publisher must.
 
 Every client may learn which key expressions others subscribe to (egress declare_subscriber on the
 swarm's keys): Zenoh clients only send a put that has a subscriber, so a publisher needs it. That
@@ -27,9 +32,9 @@ reveals key expressions, never data.
 
 from __future__ import annotations
 
-from schemas import keys
+from schemas import keys, ros2
 
-SERVICES = ("simulator", "metrics", "codec-server", "codec-trainer", "launcher", "monitor")
+SERVICES = ("simulator", "metrics", "codec-server", "codec-trainer", "launcher", "monitor", "ros2-bridge")
 
 
 def service_names(agents: int) -> list[str]:
@@ -69,8 +74,14 @@ def _watch(expr: str) -> list[Grant]:
             (["liveliness_token"], "egress", [expr])]
 
 
-def _grants(swarm: str, name: str) -> list[Grant]:
-    """Returns what one service may do."""
+def ros2_keys(swarm: str, ros_domain: int = 0) -> list[str]:
+    """Returns the ROS 2 data keys the bridge may put: its swarm's namespace and /tf, on one ROS domain."""
+    domain = int(ros_domain)
+    return [f"{domain}{ros2.swarm_namespace(swarm)}/**", f"{domain}/tf/**"]
+
+
+def _grants(swarm: str, name: str, ros_domain: int = 0) -> list[Grant]:
+    """Returns what one service may do (the bridge: on ROS domain `ros_domain`)."""
     p = keys.swarm_prefix(swarm)
     if name.startswith("agent-"):
         i = int(name.split("-", 1)[1])
@@ -99,16 +110,22 @@ def _grants(swarm: str, name: str) -> list[Grant]:
         return _publish(keys.train_key(swarm)) + _subscribe(keys.stats_key(swarm, "simulator")) + _watch(f"{p}/alive/**")
     if name == "monitor":
         return _watch(f"{p}/alive/**")
+    if name == "ros2-bridge":
+        ros = ros2_keys(swarm, ros_domain)
+        return (_subscribe(keys.state_key(swarm), keys.input_key(swarm), keys.run_key(swarm)) + _query(keys.run_key(swarm))
+                + _publish(*ros)
+                + [(["declare_subscriber"], "egress", ros)] + _token(f"{ros2.LIVELINESS_PREFIX}/{int(ros_domain)}/**"))
     raise ValueError(f"unknown service {name!r}; known: agent-<i>, {', '.join(SERVICES)}")
 
 
-def access_control(swarm: str, agents: int) -> dict:
-    """Returns Zenoh's `access_control` section for the swarm: default deny, one subject and policy per service."""
+def access_control(swarm: str, agents: int, ros_domain: int = 0) -> dict:
+    """Returns Zenoh's `access_control` section for the swarm: default deny, one subject and policy per service (the
+    ROS 2 bridge's on ROS domain `ros_domain`)."""
     p = keys.swarm_prefix(swarm)
     rules, subjects, policies = [], [], []
     for name in service_names(agents):
         ids = []
-        grants = _grants(swarm, name) + [(["declare_subscriber"], "egress", [f"{p}/**"])]
+        grants = _grants(swarm, name, ros_domain) + [(["declare_subscriber"], "egress", [f"{p}/**"])]
         for n, (messages, flow, key_exprs) in enumerate(grants):
             rule_id = f"{name}-{n}"
             rules.append(_rule(rule_id, messages, flow, key_exprs))
