@@ -33,9 +33,8 @@ FRONT_DOOR = "commands.cli"  # `dmpc plot` and `dmpc reproduce` reach into tools
 TRAINER = "services.codec_trainer"
 LONG_LINES = 500
 LONG_REASON = "Why one module"  # the docstring's paragraph of a module over LONG_LINES lines
-# Long modules still to split (issue 29): tools/reproduce/report.py (788 lines: docs/RESULTS.md and the paper's
-# figures of single runs, two things) and figures.py (513); tools/soak.py is the soak's work in progress.
-LONG_PENDING = ("tools.reproduce", "tools.soak")
+# Long modules of work in progress: tools/soak.py (issue 28), until it says why or is split.
+LONG_PENDING = ("tools.soak",)
 
 
 def _modules() -> dict[str, Path]:

@@ -7,6 +7,9 @@ write nothing (tools.reproduce.report runs and saves them), so tests build them 
 drawn for a codec carries the codec's name as its gid. Their shared look (each codec's colour, marker, how an upper
 bound is drawn) is tools.reproduce.style; what a reader would trip over, tools.reproduce.defects (`figure_defects`,
 re-exported here with the style's names, as the figures' public interface).
+
+Why one module of about 520 lines: the nine figures share their drawing helpers (panels, paths, value traces,
+legends, the paper's marks); each figure is one function of its own.
 """
 
 from __future__ import annotations
