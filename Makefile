@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: setup demo simulate test lint bench models models-paper models-paper-table models-quick schemas swarm images e2e secrets reproduce system-deps clean \
+.PHONY: setup demo simulate test lint bench models models-paper models-paper-table models-quick schemas swarm images e2e soak secrets reproduce system-deps clean \
 	pi-image pi-image-test grafana-password
 
 setup: $(STAMP)
@@ -89,6 +89,13 @@ secrets:
 # Last stdout line: one JSON object. Not part of `make test` (needs root and a Docker engine).
 e2e: setup
 	$(PY) -m tools.e2e
+
+# The secured 4-agent SHRED swarm run after run for SOAK_S seconds through faults injected from outside (router and
+# agent SIGKILL, an agent's link down, garbage from a valid identity), watched from /proc and a real Prometheus.
+# Root (one agent in a network namespace). Results in build/soak/<stamp>/; last stdout line: one JSON object.
+SOAK_S ?= 1800
+soak: setup system-deps
+	$(PY) -m tools.soak --seconds $(SOAK_S)
 
 # Grafana reads GRAFANA_ADMIN_PASSWORD only when its volume is new. After changing it in .env: recreate the container
 # with the new value, then write it into Grafana's database (through stdin: it never appears in a process list).

@@ -33,8 +33,8 @@ FRONT_DOOR = "commands.cli"  # `dmpc plot` and `dmpc reproduce` reach into tools
 TRAINER = "services.codec_trainer"
 LONG_LINES = 500
 LONG_REASON = "Why one module"  # the docstring's paragraph of a module over LONG_LINES lines
-# Long modules of work in progress: tools/soak.py (issue 28), until it says why or is split.
-LONG_PENDING = ("tools.soak",)
+# Long modules of work in progress, exempt until they say why or are split (none now).
+LONG_PENDING = ()
 
 
 def _modules() -> dict[str, Path]:

@@ -23,7 +23,7 @@ import zenoh
 from prometheus_client import Counter, Gauge
 
 from schemas import keys, wire
-from schemas.codec import BundleError
+from schemas.codec import MAX_BUNDLE_BYTES, BundleError
 from services.codec_server.config import CodecServerConfig
 from services.codec_server.store import CodecStore
 from services.common.node import Event, Node, Received
@@ -43,7 +43,7 @@ class CodecServer(Node):
         super().__init__(session, max_queued=MAX_UPLOADS_QUEUED)
         self.swarm, self.store, self.log, self.public_key = swarm, store, log, public_key
         if store.versions_dir is not None:  # first: once a queryable answers, uploads are heard too
-            self.subscribe("upload", keys.codec_upload_key(swarm, "*"))
+            self.subscribe("upload", keys.codec_upload_key(swarm, "*"), max_bytes=MAX_BUNDLE_BYTES)
         self.queryables = [session.declare_queryable(keys.codec_version_key(swarm, "*"), self._on_version_query),
                            session.declare_queryable(keys.codec_key(swarm, "*"), self._on_bundle_query)]
         for name in store.names():

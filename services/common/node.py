@@ -19,8 +19,22 @@ from dataclasses import dataclass
 import zenoh
 
 from schemas import keys
+from schemas.wire import MAX_MESSAGE_BYTES
 
 MAX_QUEUED = 10_000  # events waiting for the main thread; beyond that a flood is dropped at the door
+
+
+class TooLarge(bytes):
+    """The payload of a sample over its subscription's limit: empty, but as long as the sample was, so that the
+    decoder's size check (schemas.wire, schemas.codec) refuses it with its usual error."""
+
+    def __new__(cls, size: int):
+        obj = super().__new__(cls)
+        obj.size = size
+        return obj
+
+    def __len__(self) -> int:
+        return self.size
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,10 +71,15 @@ class Node:
         self.max_queued = max_queued
         self.subscribers: list = []
 
-    def subscribe(self, topic: str, key_expr: str, remote_only: bool = False) -> None:
-        """Queues every sample on key_expr as Received(topic, ...); remote_only: not this session's own puts."""
+    def subscribe(self, topic: str, key_expr: str, remote_only: bool = False, max_bytes: int = MAX_MESSAGE_BYTES) -> None:
+        """Queues every sample on key_expr as Received(topic, ...); remote_only: not this session's own puts. A sample
+        over max_bytes (default: the wire's limit, which decoding refuses anyway) is queued as its size alone
+        (`TooLarge`), never copied, so its handler counts and drops it as before (issue 28: bursts of 1 MB puts from a
+        valid identity left lasting RSS steps of 17 to 47 MB in every service)."""
         def callback(sample: zenoh.Sample) -> None:
-            self._put(Received(topic, str(sample.key_expr), sample.payload.to_bytes()), topic)
+            size = len(sample.payload)
+            payload = TooLarge(size) if size > max_bytes else sample.payload.to_bytes()
+            self._put(Received(topic, str(sample.key_expr), payload), topic)
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         self.subscribers.append(self.session.declare_subscriber(key_expr, callback, allowed_origin=origin))

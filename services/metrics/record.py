@@ -4,8 +4,10 @@
 
 record.jsonl has one JSON object per line, flushed as it is written, so a crash loses at most the
 last step: `start` (the run message), `step` (the simulator's step plus every agent's statistics of
-that step), `event` (an agent vanished or came back), `summary` (the last line, the same object as
-summary.json). trajectory.csv has the header and number format of `dmpc simulate`'s run folders.
+that step), `lost` (a step the simulator made that never reached this service, e.g. while the router
+was down, with its cause), `event` (an agent vanished or came back), `summary` (the last line, the
+same object as summary.json). Every step of a finished run is a `step` or a `lost` line (issue 28).
+trajectory.csv has the header and number format of `dmpc simulate`'s run folders.
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ class RunRecord:
         self.by_step: dict[int, dict[int, AgentStats]] = {}
         self.events: list[dict] = []
         self.pending: deque[StepRecord] = deque()  # written LAG_STEPS steps later (their agent stats may lag)
+        self.written = -1  # the last step t accounted for in record.jsonl (a step or a lost line)
+        self.lost = 0
         self._line({"type": "start", **start.model_dump(mode="json")})
 
     def _line(self, obj: dict) -> None:
@@ -86,7 +90,18 @@ class RunRecord:
         reported = [i for i in range(self.agents) if i not in record.missing]
         return float(record.values[reported[0]]) if reported else float("nan")
 
+    def _mark_lost(self, until: int, cause: str) -> None:
+        """Writes a `lost` line for every step after the last one accounted for, up to `until` (excluded)."""
+        for t in range(self.written + 1, until):
+            self._line({"type": "lost", "t": t, "time_s": t * DT_S, "cause": cause})
+            self.lost += 1
+        self.written = max(self.written, until - 1)
+
     def _write_step(self, record: StepRecord) -> None:
+        if record.t <= self.written:  # a duplicate or a step older than one already written: keep the first
+            return
+        self._mark_lost(record.t, "not received (the bus lost it: router or link down)")
+        self.written = record.t
         stats = self.by_step.pop(record.t, {})
         self._line({"type": "step", "t": record.t, "time_s": record.time_s, "missing": record.missing,
                     "value_function": self.value_of(record),
@@ -101,6 +116,8 @@ class RunRecord:
         """Writes the last step, the summary line and summary.json; returns the summary."""
         while self.pending:
             self._write_step(self.pending.popleft())
+        if stop is not None:  # the simulator's count of the steps it made: the rest never came
+            self._mark_lost(stop.steps_done, "not received (the bus lost it: router or link down)")
         summary = self.summary(stop)
         self._line({"type": "summary", **summary})
         (self.folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -131,7 +148,7 @@ class RunRecord:
                                   final, outcomes, wall)
         plan_bytes = max((s.plan_bytes for s in self.latest.values()), default=None)
         return summary_dict(result, {
-            "plan_bytes": plan_bytes, "mode": start.mode, "run_id": start.run_id,
+            "plan_bytes": plan_bytes, "mode": start.mode, "run_id": start.run_id, "steps_lost": self.lost,
             "steps_planned": start.steps, "reason": stop.reason if stop else "no stop message (simulator gone)",
             "lost_agents": stop.lost if stop else sorted({e["agent"] for e in self.events
                                                           if e["event"] == "agent_lost"}),
