@@ -316,7 +316,8 @@ def test_the_metrics_service_counts_valid_messages_of_another_formation_invalid(
     labels = {"swarm": "fits", "codec": "none", "codec_version": "1"}
     assert REGISTRY.get_sample_value("dmpc_swarm_invalid_messages_total", {**labels, "key": "stats"}) == 2
     assert REGISTRY.get_sample_value("dmpc_swarm_invalid_messages_total", {**labels, "key": "run"}) == 1
-    assert [r["type"] for r in read_records(tmp_path / "record.jsonl")] == ["start", "step", "summary"]
+    # Steps 1 and 2 of the 3 the stop message counts never came: marked lost (issue 28), each with its cause.
+    assert [r["type"] for r in read_records(tmp_path / "record.jsonl")] == ["start", "step", "lost", "lost", "summary"]
 
 
 def test_a_scenario_of_two_formation_sizes_raises_wire_error():

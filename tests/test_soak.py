@@ -264,3 +264,23 @@ def test_a_full_disk_does_not_stop_the_record(tmp_path):
         record.step(StepRecord(run_id="full", t=t, time_s=0.25 * t, poses=np.zeros((2, 3)), inputs=np.zeros((2, 2)),
                                values=[1.0, 1.0], sent_s=0.0))
     assert record.finish(None)["steps"] == 2
+
+
+def test_lost_lines_never_go_beyond_the_runs_planned_steps(tmp_path):
+    """Found by tests/test_properties_config.py once lost lines existed: a step number of 1e7 or a stop's count of 2**62 from
+    a message made the record write lost lines without end. They stop at the run's planned steps."""
+    import numpy as np
+
+    from schemas.messages import RunControl, ScenarioModel, StepRecord
+    from services.metrics.record import RunRecord
+
+    poses = np.zeros((2, 3))
+    scenario = ScenarioModel(initial=poses, goal=[0.0, 0.0, 0.0], formation=[[-0.5, 0.0], [0.5, 0.0]])
+    common = dict(run_id="big", mode="sync", scenario=scenario, horizon=20, iterations=3, steps=5, codec="none",
+                  dt_s=0.25, started_s=0.0)
+    record = RunRecord(tmp_path, RunControl(command="start", **common))
+    record.step(StepRecord(run_id="big", t=10_000_000, time_s=0.0, poses=poses, inputs=np.zeros((2, 2)), values=[1.0, 1.0],
+                           sent_s=0.0))
+    record.finish(RunControl(command="stop", steps_done=2**62, reason="finished", final_poses=poses, **common))
+    lines = [json.loads(line) for line in (tmp_path / "record.jsonl").read_text().splitlines()]
+    assert sorted(x["t"] for x in lines if x["type"] == "lost") == [0, 1, 2, 3, 4]

@@ -91,8 +91,9 @@ class RunRecord:
         return float(record.values[reported[0]]) if reported else float("nan")
 
     def _mark_lost(self, until: int, cause: str) -> None:
-        """Writes a `lost` line for every step after the last one accounted for, up to `until` (excluded)."""
-        for t in range(self.written + 1, until):
+        """Writes a `lost` line for every step after the last one accounted for, up to `until` (excluded) and never
+        beyond the run's planned steps (a step number or count from a hostile message must not make it write more)."""
+        for t in range(self.written + 1, min(until, self.start.steps)):
             self._line({"type": "lost", "t": t, "time_s": t * DT_S, "cause": cause})
             self.lost += 1
         self.written = max(self.written, until - 1)
