@@ -29,8 +29,7 @@ from tools.reproduce.main import (
     read_records,
 )
 
-PAPER_SCALE = {"table-h20": "200 scenarios per N", "table-horizons": "the H = 20 test scenarios (N = 2..4) per H",
-               "cdf-y": "60 scenarios of N = 2..4", "table-channel": "3 to 5 repetitions per case on Raspberry Pis"}
+# The headings of docs/RESULTS.md's tables (tools.reproduce.report writes them; the table figures read them back).
 TITLES = {"table-h20": "Value function at T_end for H = 20 (the paper's Table \"Overview of cost at T_end for H = 20\")",
           "table-horizons": "Value function at T_end for H = 18..30, variable-horizon codecs (the paper's Table for H = 18..30)",
           "cdf-y": "Lateral (y) error at 300 s (the paper's CDF figures)",

@@ -53,6 +53,7 @@ from tools.reproduce.paper_figures import (  # noqa: F401 - tests and tools use 
     FIGURE_RUNS,
     PAPER_CODECS,
     PAPER_FIGURES,
+    TITLES,
     FigureRuns,
     _cells,
     _paper_figures,
@@ -65,10 +66,6 @@ from tools.reproduce.paper_figures import (  # noqa: F401 - tests and tools use 
 
 PAPER_SCALE = {"table-h20": "200 scenarios per N", "table-horizons": "the H = 20 test scenarios (N = 2..4) per H",
                "cdf-y": "60 scenarios of N = 2..4", "table-channel": "3 to 5 repetitions per case on Raspberry Pis"}
-TITLES = {"table-h20": "Value function at T_end for H = 20 (the paper's Table \"Overview of cost at T_end for H = 20\")",
-          "table-horizons": "Value function at T_end for H = 18..30, variable-horizon codecs (the paper's Table for H = 18..30)",
-          "cdf-y": "Lateral (y) error at 300 s (the paper's CDF figures)",
-          "table-channel": "Info received on a constrained shared medium (the paper's Table of embedded results)"}
 
 
 def _mean(records: list[dict], key: str = "final_cost", **where) -> float:
