@@ -237,6 +237,27 @@ services:
       metrics:
         condition: service_healthy
 
+  # The ROS 2 bridge, profile `ros2` (COMPOSE_PROFILES=local,ros2; docs/ROS2.md): mirrors the swarm's poses, applied
+  # inputs, formation goal and TF onto ROS 2 topics in rmw_zenoh's wire format, on this router. A ROS 2 machine with
+  # rmw_zenoh connects to port 7447 as a client and sees them (`ros2 topic list`, RViz with deploy/ros2/dmpc.rviz).
+  # DMPC_ROS_DISTRO [jazzy], DMPC_ROS_DOMAIN [0; the access-control policy of `dmpc secure init` grants domain 0
+  # only], DMPC_ROS_FRAME_ID [map]. Without credentials: -f deploy/insecure.yaml covers it too.
+  ros2-bridge:
+    <<: *dmpc
+    profiles: [ros2]
+    command: ["dmpc", "ros2-bridge"]
+    environment:
+      <<: *dmpc-env
+      DMPC_ROS_DISTRO: ${DMPC_ROS_DISTRO:-jazzy}
+      DMPC_ROS_DOMAIN: ${DMPC_ROS_DOMAIN:-0}
+      DMPC_FRAME_ID: ${DMPC_ROS_FRAME_ID:-map}
+    secrets:
+      - source: zenoh-ros2-bridge
+        target: zenoh.json5
+    depends_on:
+      router:
+        condition: service_healthy
+
   prometheus:
     image: prom/prometheus:v3.5.0
     restart: unless-stopped
@@ -318,6 +339,8 @@ secrets:
     file: ${DMPC_SECRETS:-./secrets}/clients/agent-2.json5
   zenoh-agent-3:
     file: ${DMPC_SECRETS:-./secrets}/clients/agent-3.json5
+  zenoh-ros2-bridge:  # profile ros2
+    file: ${DMPC_SECRETS:-./secrets}/clients/ros2-bridge.json5
 
 volumes:
   runs:

@@ -78,8 +78,8 @@ def add_progress_arguments(p: argparse.ArgumentParser) -> None:
     add(p)
 
 
-def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
-    """The scenario and controller flags shared by `simulate`, `swarm` and `reproduce`."""
+def add_simulation_arguments(p: argparse.ArgumentParser, plants: tuple[str, ...] = ("kinematic", "dynamic")) -> None:
+    """The scenario and controller flags shared by `simulate`, `swarm` and `reproduce` (`swarm` adds the ros2 plant)."""
     p.add_argument("--agents", type=int, default=2, help="number of robots N (>= 2)")
     p.add_argument("--horizon", type=int, default=20, help="prediction horizon H (steps of 0.25 s)")
     p.add_argument("--iterations", type=int, default=3, help="iterations per time step p_bar")
@@ -88,8 +88,9 @@ def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="scenario seed")
     p.add_argument("--family", default="random", choices=["random", "parking"],
                    help="scenario family: random (the paper's test tasks) or parking (its parallel-parking tasks)")
-    p.add_argument("--plant", default="kinematic", choices=["kinematic", "dynamic"],
-                   help="kinematic: the controller's own model; dynamic: wheel-speed limits and actuator lag")
+    p.add_argument("--plant", default="kinematic", choices=list(plants),
+                   help="kinematic: the controller's own model; dynamic: wheel-speed limits and actuator lag"
+                        + ("; ros2: robots on ROS 2 (DMPC_ROS_* settings, docs/ROS2.md)" if "ros2" in plants else ""))
     p.add_argument("--channel", default="ideal", help="ideal | medium[:rate=BIT_S,overhead=S,loss=P,jitter=S,queue=S]")
     p.add_argument("--policy", default=None, choices=["sender-exact", "consistent"],
                    help="what an agent uses for its own candidate under a lossy codec (default: the codec's)")

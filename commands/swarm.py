@@ -114,6 +114,8 @@ class SwarmOptions:
     runs: int = 1  # scenarios played one after the other (the same one: --seed)
     trainer: bool = False  # with a codec server (versions in <out>/codec-versions) and the live codec trainer
     sample_every: int = 10  # with the trainer: one raw plan in this many goes to it
+    train_every: int = 1  # with the trainer: it trains after this many runs (and on a `train` request)
+    train_seconds: float = 60.0  # with the trainer: the time box of one training
     external_agents: tuple[int, ...] = ()  # agent ids not started here: they join from elsewhere (a Pi, a VM)
     ros2: bool = False  # with the ROS 2 bridge (its distro and domain: DMPC_ROS_DISTRO, DMPC_ROS_DOMAIN)
 
@@ -133,10 +135,13 @@ class Swarm:
             options.swarm = meta["swarm"]
             self.endpoint = f"tls/localhost:{self.router_port}"  # the router certificate names localhost
         n = options.agents
-        if options.trainer and options.secure is not None:
-            raise ValueError("--trainer runs on the plain loopback bus only (its credentials are not in `dmpc secure init`)")
+        if options.trainer and options.secure is not None and not (Path(options.secure) / "models").is_dir():
+            raise ValueError(f"--trainer on the secured bus serves the codecs signed by the swarm: {options.secure} has "
+                             "no models/ (dmpc secure init --models models ...)")
         self.agent_ports = [free_port() if options.metrics else 0 for _ in range(n)]
         self.metrics_port = free_port() if options.metrics else 0
+        self.codec_server_port = free_port() if options.metrics and options.trainer else 0
+        self.trainer_port = free_port() if options.metrics and options.trainer else 0
         self.procs: dict[str, subprocess.Popen] = {}
         self.args: dict[str, list[str]] = {}
         self.run_id = options.swarm
@@ -183,15 +188,20 @@ class Swarm:
                                 "--metrics-port", str(self.metrics_port), "--metrics-host", "127.0.0.1"])
         if o.ros2:  # before the agents: the simulator's first state has someone to mirror it
             self._spawn("ros2-bridge", ["-m", "services.ros2_bridge", *self.connection("ros2-bridge"), "--metrics-port", "0"])
+        signed = Path(o.secure).resolve() if o.secure is not None else None  # the swarm's codec-signing keys
         if o.trainer:
-            models = ["--models", str(Path(o.models).resolve())] if o.models else []
+            models = ["--models", str(signed / "models" if signed else Path(o.models).resolve())] \
+                if signed or o.models else []
             self._spawn("codec-server", ["-m", "services.codec_server", *self.connection("codec-server"),
-                                         "--metrics-port", "0", "--versions", str((self.out / "codec-versions").resolve()),
-                                         *models])
+                                         "--metrics-port", str(self.codec_server_port), "--metrics-host", "127.0.0.1",
+                                         "--versions", str((self.out / "codec-versions").resolve()), *models,
+                                         *(["--codec-public-key", str(signed / "codec-signing.pub")] if signed else [])])
             self._spawn("codec-trainer", ["-m", "services.codec_trainer", *self.connection("codec-trainer"),
-                                          "--metrics-port", "0", "--codec", o.codec, "--train-every", "1",
-                                          "--train-seconds", "60", "--torch-threads", "1",
-                                          "--data", str((self.out / "codec-trainer").resolve()), *models])
+                                          "--metrics-port", str(self.trainer_port), "--metrics-host", "127.0.0.1",
+                                          "--codec", o.codec, "--train-every", str(o.train_every),
+                                          "--train-seconds", f"{o.train_seconds:g}", "--torch-threads", "1",
+                                          "--data", str((self.out / "codec-trainer").resolve()), *models,
+                                          *(["--codec-signing-key", str(signed / "codec-signing.key")] if signed else [])])
         agent_flags = ["--agents", str(o.agents), "--horizon", str(o.horizon), "--codec", o.codec,
                        "--direction", o.direction, "--combination", o.combination, "--runs", runs,
                        "--sync-timeout-s", str(o.sync_timeout_s), "--metrics-host", "127.0.0.1"]
@@ -199,7 +209,9 @@ class Swarm:
             agent_flags += ["--policy", o.policy]
         if o.trainer:
             agent_flags += ["--sample-every", str(o.sample_every)]
-        if o.models:
+        if o.trainer and signed:  # agents take only bundles the swarm signed, served or local
+            agent_flags += ["--models", str(signed / "models"), "--codec-public-key", str(signed / "codec-signing.pub")]
+        elif o.models:
             agent_flags += ["--models", str(Path(o.models).resolve())]
         for i in range(o.agents):
             args = ["-m", "services.agent", *self.connection(f"agent-{i}"), "--agent-id", str(i),
@@ -340,7 +352,7 @@ def parser() -> argparse.ArgumentParser:
     from commands.cli import _Parser, add_progress_arguments, add_simulation_arguments
 
     p = _Parser(allow_abbrev=False, prog="dmpc swarm", description="Run one scenario on a local multi-process swarm (loopback).")
-    add_simulation_arguments(p)
+    add_simulation_arguments(p, plants=("kinematic", "dynamic", "ros2"))
     p.add_argument("--timing", default="sync", choices=["sync", "realtime"],
                    help="sync: barrier per iteration (same trajectory as dmpc simulate); realtime: a tick every dt")
     p.add_argument("--out", default=None, help="run folder (default runs/swarm-<time>)")

@@ -35,3 +35,4 @@ services:
   agent-1: {environment: *plain, secrets: !reset []}
   agent-2: {environment: *plain, secrets: !reset []}
   agent-3: {environment: *plain, secrets: !reset []}
+  ros2-bridge: {environment: *plain, secrets: !reset []}  # profile ros2

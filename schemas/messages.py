@@ -176,7 +176,7 @@ class RunControl(Message):
     codec: Name
     dt_s: Annotated[float, Field(gt=0.0)]
     started_s: float
-    plant: Annotated[str, Field(pattern=r"^[a-z]{1,32}$")] = "kinematic"  # the simulated robots (dmpc.plant)
+    plant: Annotated[str, Field(pattern=r"^[a-z][a-z0-9]{0,31}$")] = "kinematic"  # the simulated robots (dmpc.plant)
     steps_done: Count = 0
     reason: Annotated[str, Field(max_length=200)] = ""
     lost: list[AgentId] = Field(default_factory=list, max_length=MAX_AGENTS)  # agents that vanished

@@ -8,10 +8,11 @@ liveliness tokens; `ros2 topic list`, `ros2 topic echo` and RViz find topics by 
 here raises `Ros2WireError` (a ValueError) and nothing else on bad input, and allocates at most what the
 input's own length allows.
 
-Why one module of about 780 lines: one table of message definitions (`_message`) drives both the CDR layout and
+Why one module of about 830 lines: one table of message definitions (`_message`) drives both the CDR layout and
 the RIHS01 hash, and the hash is a field of every key and token, so the parts of one ROS sample stay together.
-It reads in the order a sample is built: names, messages, CDR, type hashes, keys and tokens, attachment. If it
-grows (more message types), messages and CDR are the part to move out first.
+It reads in the order a sample is built: names, messages (with the helpers that turn the swarm's planar poses and
+inputs into them), CDR, type hashes, keys and tokens, attachment. If it grows (more message types), messages and CDR
+are the part to move out first.
 
 Formats, checked against (facts only, no code taken; docs/ROS2.md has the details and what stays unverified):
 - ros2/rmw_zenoh docs/design.md at 2feea92b2e423b74ae2a4c0171c56ac851db45af, "Topic and Service name mapping to
@@ -344,6 +345,41 @@ class Odometry:
 
 
 MESSAGE_TYPES: tuple[type, ...] = tuple(_FIELDS)
+
+
+# --- planar poses: the swarm's (x, y, theta) and inputs (v, omega) as ROS messages --------------------------------
+
+
+def stamp_of(seconds: float) -> Time:
+    """Returns the ROS time of `seconds` since the UNIX epoch (nanoseconds rounded; never nanosec = 10^9)."""
+    sec = math.floor(seconds)
+    nanosec = round((seconds - sec) * 1e9)  # the fraction is exact; seconds * 1e9 would lose the last digits
+    if nanosec == 1_000_000_000:
+        sec, nanosec = sec + 1, 0
+    return Time(sec=int(sec), nanosec=int(nanosec))
+
+
+def quaternion_of(theta: float) -> Quaternion:
+    """Returns the rotation by `theta` (rad) about z."""
+    return Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2.0), w=math.cos(theta / 2.0))
+
+
+def yaw_of(q: Quaternion) -> float:
+    """Returns the heading (rad, in [-pi, pi]) of a rotation: its angle about z once tilt is ignored (the z-y-x
+    Euler yaw), also for a quaternion that is not of unit length."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), q.w * q.w + q.x * q.x - q.y * q.y - q.z * q.z)
+
+
+def pose_of(pose: Any) -> Pose:
+    """Returns the ROS pose of a swarm pose (x, y, theta): z = 0, the heading as a rotation about z."""
+    x, y, theta = (float(v) for v in pose)
+    return Pose(position=Point(x=x, y=y, z=0.0), orientation=quaternion_of(theta))
+
+
+def twist_of(u: Any) -> Twist:
+    """Returns the Twist of an input u = (v, omega): forward speed on x (m/s), turn rate about z (rad/s)."""
+    v, omega = (float(x) for x in u)
+    return Twist(linear=Vector3(x=v), angular=Vector3(z=omega))
 
 # --- CDR --------------------------------------------------------------------------------------------------------
 
@@ -702,6 +738,14 @@ def publisher_token(domain_id: int, session_id: str, node_id: int, entity_id: in
                     enclave: str = "/") -> str:
     """Returns the liveliness token of a publisher of `cls` on `topic` for peers running `distro`."""
     return entity_token(EntityKind.PUBLISHER, domain_id, session_id, node_id, entity_id, namespace, node_name,
+                        topic, dds_type_name(cls.ros_type), type_hash(cls, distro), qos, enclave)
+
+
+def subscription_token(domain_id: int, session_id: str, node_id: int, entity_id: int, namespace: str,
+                       node_name: str, topic: str, cls: type, distro: RosDistro, qos: QosProfile = QosProfile(),
+                       enclave: str = "/") -> str:
+    """Returns the liveliness token of a subscription to `cls` on `topic` for peers running `distro`."""
+    return entity_token(EntityKind.SUBSCRIPTION, domain_id, session_id, node_id, entity_id, namespace, node_name,
                         topic, dds_type_name(cls.ros_type), type_hash(cls, distro), qos, enclave)
 
 

@@ -117,9 +117,10 @@ def test_the_server_stores_an_upload_announces_it_and_serves_every_version(shipp
             session.put(keys.codec_upload_key("versions", "shred"), _version(shipped, tmp_path, 2, poison=True))
             session.put(keys.codec_upload_key("versions", "shred"), _version(shipped, tmp_path, 2))
             deadline = time.monotonic() + 20
-            while not announced and time.monotonic() < deadline:
+            while not any(a.version > 1 for a in announced) and time.monotonic() < deadline:
                 time.sleep(0.05)
-            assert [(a.name, a.version) for a in announced] == [("shred", 2)]
+            # new versions announced (the server also announces its latest, version 1, as it starts)
+            assert [(a.name, a.version) for a in announced if a.version > 1] == [("shred", 2)]
             assert UPLOADS.labels("versions", "shred", "refused")._value.get() == refused_before + 1
             latest = [r.ok for r in session.get(keys.codec_key("versions", "shred"), timeout=5) if r.ok]
             pinned = [r.ok for r in session.get(keys.codec_key("versions", "shred", 1), timeout=5) if r.ok]

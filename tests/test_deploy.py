@@ -44,7 +44,7 @@ DASHBOARD = GRAFANA / "dashboards" / "dmpc.json"
 DOCKERFILE = ROOT / "Dockerfile"
 
 # Values for the variables compose.yaml requires, as a user's .env would set them.
-COMPOSE_ENV = {"DMPC_SWARM": "lab", "GRAFANA_ADMIN_PASSWORD": "test-only", "COMPOSE_PROFILES": "local,trainer"}
+COMPOSE_ENV = {"DMPC_SWARM": "lab", "GRAFANA_ADMIN_PASSWORD": "test-only", "COMPOSE_PROFILES": "local,trainer,ros2"}
 REQUIRED_VARS = {COMPOSE: {"DMPC_SWARM", "GRAFANA_ADMIN_PASSWORD"},
                  PI_COMPOSE: {"DMPC_AGENT_ID", "DMPC_AGENTS", "DMPC_SWARM", "DMPC_ROUTER"}}
 ENV_EXAMPLES = {COMPOSE: ROOT / ".env.example", PI_COMPOSE: ROOT / "deploy" / "pi" / "agent.env.example"}
@@ -56,6 +56,7 @@ SERVICE_CONFIG = {
     "metrics": "services.metrics.config",
     "codec-server": "services.codec_server.config",
     "codec-trainer": "services.codec_trainer.config",
+    "ros2-bridge": "services.ros2_bridge.config",
 }
 # `dmpc <subcommand>` with an argparse parser of its own (module with `parser()`).
 TOOL_PARSERS = {"router": "services.router.config", "health": "commands.health", "dashboard": "commands.dashboard"}

@@ -74,8 +74,9 @@ def test_a_trained_version_reaches_the_agents_at_the_next_run(tmp_path):
                     "--timing", "sync", "--seed", "3", "--wait-for-metrics", "--runs", "1"]
         procs["simulator"] = _spawn("simulator", [*simulate, "--run-id", "first", "--duration-s", "20"], logs)
         assert procs["simulator"].wait(timeout=300) == 0, "the first run failed"
-        _until(lambda: announced, 240.0, "version 2 announced", procs)
-        assert [(a.name, a.version) for a in announced] == [("shred", 2)]
+        _until(lambda: any(a.version > 1 for a in announced), 240.0, "version 2 announced", procs)
+        # new versions (the codec server also announces its latest, version 1, as it starts)
+        assert [(a.name, a.version) for a in announced if a.version > 1] == [("shred", 2)]
         procs["simulator"] = _spawn("simulator-2", [*simulate, "--run-id", "second", "--duration-s", "150"], logs)
         assert procs["simulator"].wait(timeout=300) == 0, "the second run failed"
         assert procs["metrics"].wait(timeout=60) == 0

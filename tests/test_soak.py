@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -37,14 +38,16 @@ def test_the_schedule_is_the_seeds_and_has_every_kind_once_per_round():
     assert all(40.0 <= f.at_s <= 1800.0 - 45.0 for f in a)
     assert all(later.at_s - earlier.at_s >= 0.85 * 60.0 - 0.1 for earlier, later in zip(a, a[1:], strict=False))
     assert all(5.0 <= f.duration_s <= 30.0 for f in a if f.kind == "link_down")
+    assert all(f.duration_s == 50.0 for f in a if f.kind == "codec_server_down")  # a 60-s gap leaves it 50 s
     assert all(f.duration_s == 0.0 for f in a if f.kind == "garbage")
 
 
 def test_a_short_schedule_fits_its_soak_and_its_gaps():
-    faults = fault_schedule(0, 90.0, first_s=12.0, gap_s=12.0, tail_s=15.0)
+    faults = fault_schedule(0, 120.0, first_s=12.0, gap_s=12.0, tail_s=15.0)
     assert sorted(f.kind for f in faults[:len(KINDS)]) == sorted(KINDS)
-    assert all(f.at_s + f.duration_s <= 90.0 - 15.0 for f in faults)
-    assert all(f.duration_s == 5.0 for f in faults if f.kind == "link_down")  # the shortest: a 12 s gap is tight
+    assert all(f.at_s + f.duration_s <= 120.0 - 15.0 for f in faults)
+    short = ("link_down", "disk_full", "codec_server_down")  # the shortest: a 12 s gap is tight
+    assert all(f.duration_s == 5.0 for f in faults if f.kind in short)
 
 
 def _timeline(full: list[bool], start_s: float = 100.0, recorded: set[int] | None = None) -> list[Slot]:
@@ -128,7 +131,7 @@ def test_a_short_soak_with_one_fault_of_each_kind(request, tmp_path):
         pytest.skip("a soak of real processes: run with -m soak")
     if os.geteuid() != 0:
         pytest.skip("needs root (the link_down agent lives in its own network namespace)")
-    cmd = [sys.executable, "-m", "tools.soak", "--seconds", "120", "--run-s", "15", "--first-s", "12", "--gap-s", "14",
+    cmd = [sys.executable, "-m", "tools.soak", "--seconds", "150", "--run-s", "15", "--first-s", "12", "--gap-s", "14",
            "--seed", "2", "--out", str(tmp_path / "soak")]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -171,11 +174,9 @@ def test_a_record_marks_the_steps_it_never_received_with_a_cause(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["steps_lost"] == 2
 
 
-@pytest.mark.xfail(strict=True, reason="issue 28, found by the soak (simulator_restart): a restarted simulator numbers "
-                   "its runs from <run-id>-0 again, and the metrics service opens <out>/<run id>/record.jsonl with 'w', "
-                   "so the records of every run before the restart are replaced. Fix: services/metrics/main.py:138 "
-                   "picks a fresh folder when one exists (and services/simulator/main.py:215-217 numbers runs with "
-                   "the start time)")
+# Issue 28, found by the soak (simulator_restart): a restarted simulator numbered its runs from <run-id>-0 again and the
+# metrics service opened <out>/<run id>/record.jsonl with 'w', replacing the records of the runs before the restart.
+# Fixed: services/metrics/main.py records a run id seen again into <run id>.1, .2, ...
 def test_a_run_id_seen_again_does_not_replace_the_record_of_the_first(tmp_path):
     import logging
 
@@ -240,10 +241,9 @@ def test_an_oversize_payload_is_queued_as_its_size_alone(session):
         wire.decode_plan(big)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 28, found by the soak (disk_full): on a full disk RunRecord's writes raise "
-                   "OSError ENOSPC (services/metrics/record.py:44 and :54), the metrics service exits 1, restarts into "
-                   "the same error while the disk stays full, and the open run's record keeps no summary. Fix: RunRecord "
-                   "catches OSError, counts it, keeps the run in memory and writes `lost` lines once space is back")
+# Issue 28, found by the soak (disk_full): on a full disk RunRecord's writes raised OSError ENOSPC, the metrics service
+# exited 1 and restarted into the same error while the disk stayed full, and the open run kept no summary. Fixed:
+# services/metrics/record.py's AppendFile keeps what it could not write in memory and writes it first once there is space.
 def test_a_full_disk_does_not_stop_the_record(tmp_path):
     import numpy as np
 
@@ -266,6 +266,48 @@ def test_a_full_disk_does_not_stop_the_record(tmp_path):
     assert record.finish(None)["steps"] == 2
 
 
+def test_a_record_written_while_the_disk_was_full_is_whole_once_there_is_space(tmp_path):
+    """A child process whose file-size limit stands for the disk (writes beyond it fail with EFBIG, as ENOSPC would):
+    the run goes on and ends while its files cannot grow, and once the limit is lifted every line is there, once, in
+    order (found by the soak: the record of a run that ended on the full disk had no summary and a torn last line)."""
+    script = f"""
+import json, resource, signal
+from pathlib import Path
+import numpy as np
+from schemas.messages import RunControl, ScenarioModel, StepRecord
+from services.metrics.record import RunRecord
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write beyond the limit then fails with EFBIG instead of killing
+soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+poses = np.array([[0.0, 1.0, 0.5], [1.5, -2.0, 3.0]])
+scenario = ScenarioModel(initial=poses, goal=[1.0, 2.0, 0.1], formation=[[-0.5, 0.0], [0.5, 0.0]])
+start = RunControl(run_id="r", command="start", mode="realtime", scenario=scenario, horizon=20, iterations=3,
+                   steps=40, codec="none", dt_s=0.25, started_s=0.0)
+record = RunRecord(Path({str(tmp_path)!r}), start)
+for t in range(40):
+    if t == 5:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1024, hard))  # the disk is full from step 5 on
+    record.step(StepRecord(run_id="r", t=t, time_s=0.25 * t, poses=poses, inputs=np.zeros((2, 2)),
+                           values=[float(t), 1.0], sent_s=0.0))
+summary = record.finish(None)  # the run ends while the disk is still full
+waiting = len(record.unwritten)
+resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))  # space again: the metrics service tries them again
+left = [f for f in record.unwritten if not f.close()]
+print(json.dumps(dict(summary, waiting=waiting, left=len(left))))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout.splitlines()[-1])
+    assert summary["record_write_errors"] > 0 and summary["record_lines_dropped"] == 0
+    assert summary["waiting"] == 3 and summary["left"] == 0  # record, trajectory and summary.json waited for space
+    lines = [json.loads(line) for line in (tmp_path / "record.jsonl").read_text().splitlines()]
+    assert [x["type"] for x in lines] == ["start", *["step"] * 40, "summary"]
+    assert [x["t"] for x in lines[1:-1]] == list(range(40))
+    rows = (tmp_path / "trajectory.csv").read_text().splitlines()
+    assert len(rows) == 1 + 40 * 2 and [int(r.split(",")[0]) for r in rows[1::2]] == list(range(40))
+    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 40
+
+
 def test_lost_lines_never_go_beyond_the_runs_planned_steps(tmp_path):
     """Found by tests/test_properties_config.py once lost lines existed: a step number of 1e7 or a stop's count of 2**62 from
     a message made the record write lost lines without end. They stop at the run's planned steps."""
@@ -284,3 +326,18 @@ def test_lost_lines_never_go_beyond_the_runs_planned_steps(tmp_path):
     record.finish(RunControl(command="stop", steps_done=2**62, reason="finished", final_poses=poses, **common))
     lines = [json.loads(line) for line in (tmp_path / "record.jsonl").read_text().splitlines()]
     assert sorted(x["t"] for x in lines if x["type"] == "lost") == [0, 1, 2, 3, 4]
+
+
+def test_a_faults_own_alert_counts_when_it_fires_after_the_fault_and_resolves_later():
+    from tools.soak import alert_outcome
+
+    seen = [(10.0, ["DmpcServiceRestarted:127.0.0.1:9102"]), (20.0, []), (30.0, ["DmpcStepsLost:"]),
+            (35.0, ["DmpcStepsLost:", "DmpcServiceRestarted:127.0.0.1:9101"]), (60.0, ["DmpcServiceRestarted:127.0.0.1:9101"]),
+            (95.0, [])]
+    out = alert_outcome(["DmpcStepsLost", "DmpcServiceRestarted:127.0.0.1:9101", "DmpcRunUnfinished"], 25.0, 27.0, seen)
+    assert out["DmpcStepsLost"] == {"fired_s": 5.0, "resolved_s": 35.0}  # resolved at 60 s: it no longer fired
+    assert out["DmpcServiceRestarted:127.0.0.1:9101"] == {"fired_s": 10.0, "resolved_s": 70.0}
+    assert out["DmpcRunUnfinished"] == {"fired_s": None, "resolved_s": None}
+    # another instance's restart before the fault is not this fault's alert
+    assert alert_outcome(["DmpcServiceRestarted:127.0.0.1:9102"], 25.0, 27.0, seen)["DmpcServiceRestarted:127.0.0.1:9102"] \
+        == {"fired_s": None, "resolved_s": None}

@@ -420,12 +420,53 @@ def test_the_codec_server_stores_each_version_and_the_next_one_grows_from_it(rec
             assert wait_for(lambda: metric("dmpc_trainer_sequences_recorded_total", swarm, source="sample") == sent)
             for k in (1, 2):
                 session.put(keys.train_key(swarm), wire.encode(TrainRequest(codec="shred")))
-                assert wait_for(lambda k=k: len(announced) == k, 60.0), f"version {k + 1} not announced"
+                assert wait_for(lambda k=k: len([a for a in announced if a.version > 1]) == k, 60.0), \
+                    f"version {k + 1} not announced"
         finally:
             stop.set()
             server.join(timeout=20)
+    announced = [a for a in announced if a.version > 1]  # the server announces its latest (1) as it starts, too
     assert [a.version for a in announced] == [2, 3]
     stored = {v: json.loads((tmp_path / "versions" / "shred" / str(v) / "manifest.json").read_text()) for v in (2, 3)}
     assert stored[3]["parent"] == {"version": 2, "sha256": announced[0].sha256}  # grown from the stored version 2
     assert stored[2]["parent"]["version"] == 1  # the shipped SHRED, whose weights.npz is recovered from its ONNX
     assert stored[2]["training"]["warm_start"] is True and stored[3]["training"]["warm_start"] is True
+
+
+@pytest.mark.parametrize("first_resend_s", [0.5, 3600.0])
+def test_a_version_published_while_the_codec_server_is_down_is_put_again_until_it_is_stored(recorded, tmp_path,
+                                                                                             monkeypatch, first_resend_s):
+    """Issue 28 (the soak's codec-server fault): a put on codec-upload/<name> while no codec server listens reaches no
+    one. The trainer puts the version again, backing off (0.5 s), and at once when a codec server that starts announces
+    an older version (3600 s: no timed put comes within the test)."""
+    from services.codec_server.config import CodecServerConfig
+    from services.codec_server.main import main as serve_main
+
+    monkeypatch.setattr(trainer, "RESEND_FIRST_S", first_resend_s)
+    swarm = f"trainer-resend-{int(first_resend_s)}"
+    with running_trainer(tmp_path, swarm, epochs=1) as (config, session):
+        uploads = collect_uploads(session, swarm)
+        sent = send_samples(session, swarm, recorded[:1])
+        assert wait_for(lambda: metric("dmpc_trainer_sequences_recorded_total", swarm, source="sample") == sent)
+        session.put(keys.train_key(swarm), wire.encode(TrainRequest(codec="shred")))
+        if first_resend_s < 1:
+            assert wait_for(lambda: len(uploads) >= 2, 60.0), "the unannounced version was not put again"
+            assert metric("dmpc_trainer_uploads_resent_total", swarm) >= 1
+        else:
+            assert wait_for(lambda: uploads, 60.0), "nothing published"
+        assert metric("dmpc_trainer_unconfirmed_version", swarm) == 2
+        announced: list[CodecVersion] = []
+        session.declare_subscriber(keys.codec_version_key(swarm, "shred"),
+                                   lambda s: announced.append(wire.decode(s.payload.to_bytes(), CodecVersion)))
+        server_config = CodecServerConfig(swarm=swarm, mode="peer", connect=config.listen, no_multicast_scouting=True,
+                                          versions=tmp_path / "versions", log_level="warning")
+        stop = threading.Event()
+        server = threading.Thread(target=serve_main, args=(server_config, stop), daemon=True)
+        server.start()  # the codec server comes back
+        try:
+            assert wait_for(lambda: any(a.version == 2 for a in announced), 60.0), "the version was never stored"
+            assert wait_for(lambda: metric("dmpc_trainer_unconfirmed_version", swarm) == 0, 30.0)
+        finally:
+            stop.set()
+            server.join(timeout=20)
+    assert json.loads((tmp_path / "versions" / "shred" / "2" / "manifest.json").read_text())["version"] == 2

@@ -15,6 +15,9 @@ rules of deploy/prometheus/alerts.yml. A fault schedule drawn from `--seed` is i
                        but a fresh --run-id (with the same one it replaces the earlier runs' records)
     disk_full          the swarm's folder (the metrics service's records; not the logs) is a 64 MB tmpfs: a
                        file fills it for 5-30 s, then is deleted
+    codec_server_down  the live trainer is asked to train (a `train` request as the launcher) and the codec server
+                       is stopped (SIGKILL) at once, for 20-75 s: the trainer publishes its version while no
+                       server listens, and must get it stored once the server is back
     garbage            a client holding a valid identity (agent 2's certificate and password, as a compromised
                        robot would) puts bursts of random bytes, well-formed msgpack of the wrong shape and 1 MB
                        payloads on the keys agent 2 may publish (plan, input, stats)
@@ -35,8 +38,9 @@ Why one module of about 700 lines: it is one experiment that is run and read as 
 its pure half (schedule, step slots, recovery, growth, the result) is on top and tested on its own
 (tests/test_soak.py), the processes, the namespace and Prometheus below.
 
-Not yet injected (issue 28): the codec server stopped while the trainer announces a version (`dmpc swarm --trainer`
-runs on the plain bus only).
+Each fault kind has the alerts that must fire for it (EXPECTED_ALERTS); a fault's alerts count as resolved once none
+of them fires any more before the next fault. Restarts are counted twice: by the soak's supervisor, and as Prometheus
+saw them (`changes(process_start_time_seconds[...])` of the scraped services: agents, metrics, codec server, trainer).
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.parse
 import urllib.request
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -59,15 +64,24 @@ from commands.swarm import REPO, Swarm, SwarmOptions, free_port, terminate, wait
 from dmpc.formation import DT_S
 from services.common.environment import configure_core
 
-KINDS = ("router_kill", "agent_kill", "link_down", "garbage", "simulator_restart", "disk_full")
+KINDS = ("router_kill", "agent_kill", "link_down", "garbage", "simulator_restart", "disk_full", "codec_server_down")
 DISK_MB = 64  # the tmpfs the metrics service (and the logs) write to; disk_full fills it
 KILLED_AGENT, GARBAGE_IDENTITY, NETNS_AGENT = 1, 2, 3
-KILLS = {"router_kill": "router", "agent_kill": f"agent-{KILLED_AGENT}", "simulator_restart": "simulator"}
+KILLS = {"router_kill": "router", "agent_kill": f"agent-{KILLED_AGENT}", "simulator_restart": "simulator",
+         "codec_server_down": "codec-server"}
+# The alerts that must fire for each kind of fault (deploy/prometheus/alerts.yml): a restart seen by Prometheus, the
+# records lost while the bus was down, the unfinished run, the full disk, the garbage, the version not served.
+EXPECTED_ALERTS = {"router_kill": ("DmpcStepsLost",), "agent_kill": ("DmpcServiceRestarted",),
+                   "link_down": ("DmpcInfoReceivedLow",), "simulator_restart": ("DmpcRunUnfinished",),
+                   "disk_full": ("DmpcRecordWriteFailing",), "garbage": ("DmpcInvalidMessages",),
+                   "codec_server_down": ("DmpcCodecVersionUnconfirmed", "DmpcServiceRestarted")}
+TRAIN_SECONDS = 15.0  # the live trainer's time box in the soak (codec_server_down asks it to train)
 RESTART_DELAY_S = 2.0
 MAX_RESTARTS = 100  # per service: a crash loop stops being restarted (and shows in `restarts`)
 SAMPLE_EVERY_S = 10.0
 RESTART_SETTLE_S = 30.0
 ALERTS_EVERY_S = 5.0
+END_WAIT_S = 150.0  # the longest alert window (DmpcServiceRestarted: 2 min) and an evaluation
 PREFIX = "dmpcsoak-"
 
 
@@ -82,9 +96,9 @@ class Fault:
 
 def fault_schedule(seed: int, soak_s: float, kinds: tuple[str, ...] = KINDS, first_s: float = 40.0,
                    gap_s: float = 60.0, tail_s: float = 45.0) -> list[Fault]:
-    """Returns the faults of a soak: one every ~gap_s from first_s until tail_s before the end, the kinds in a
-    shuffled order per round so each kind comes once per len(kinds) faults; link_down lasts 5-30 s (less if the gap
-    is shorter), kills are undone after RESTART_DELAY_S."""
+    """Returns the faults of a soak: one every ~gap_s from first_s, each undone tail_s before the end, the kinds in a
+    shuffled order per round so each kind comes once per len(kinds) faults; link_down and disk_full last 5-30 s,
+    codec_server_down 60-75 s (each less if the gap is shorter), kills are undone after RESTART_DELAY_S."""
     rng = random.Random(seed)
     faults: list[Fault] = []
     order: list[str] = []
@@ -98,10 +112,15 @@ def fault_schedule(seed: int, soak_s: float, kinds: tuple[str, ...] = KINDS, fir
         kind = order.pop()
         if kind in ("link_down", "disk_full"):
             duration = rng.uniform(5.0, max(5.0, min(30.0, gap_s - 10.0)))
+        elif kind == "codec_server_down":  # the trainer publishes while it is down; 30 s more fire the alert
+            shortest = max(5.0, min(60.0, gap_s - 10.0))
+            duration = rng.uniform(shortest, max(shortest, min(75.0, gap_s - 10.0)))
         elif kind in KILLS:
             duration = RESTART_DELAY_S
         else:
             duration = 0.0
+        if at + duration > soak_s - tail_s:
+            break
         faults.append(Fault(kind, round(at, 1), round(duration, 1)))
         at += gap_s * rng.uniform(0.85, 1.15)
     return faults
@@ -239,6 +258,29 @@ def run_windows(run: dict, until_s: float) -> tuple[float, float] | None:
     return begin, min(until_s, begin + int(start["steps"]) * float(start.get("dt_s", DT_S)))
 
 
+ALERT_WINDOW_S = 90.0  # after a fault is undone, its alerts have this long to fire (a `for: 30s`, 1-min windows)
+
+
+def _matches(alert: str, expected: str) -> bool:
+    """Returns whether a firing alert ("Name:who") is the expected one ("Name", any who, or "Name:who")."""
+    return alert == expected or ":" not in expected and alert.partition(":")[0] == expected
+
+
+def alert_outcome(expected: list[str], at_s: float, end_s: float, seen: list[tuple[float, list[str]]]) -> dict:
+    """Returns, for one fault at at_s (undone at end_s), from the alerts seen firing ([(elapsed_s, ["Name:who"])]):
+    for each expected alert, the seconds after the fault it was first seen firing (up to ALERT_WINDOW_S after the fault
+    was undone) and the seconds after the fault it was first seen no longer firing after that (None: not seen)."""
+    out = {}
+    for want in expected:
+        fired = next((at for at, names in seen if at_s <= at <= end_s + ALERT_WINDOW_S
+                      and any(_matches(a, want) for a in names)), None)
+        resolved = None if fired is None else next(
+            (at for at, names in seen if at > fired and not any(_matches(a, want) for a in names)), None)
+        out[want] = {"fired_s": None if fired is None else round(fired - at_s, 1),
+                     "resolved_s": None if resolved is None else round(resolved - at_s, 1)}
+    return out
+
+
 def analyse(runs: list[dict], faults: list[dict], samples: list[dict], soak_s: float, t0_wall: float,
             end_wall: float, alerts_not_resolved: list[str] | None, notes: list[str]) -> dict:
     """Returns the soak's result object (the JSON line) from the run records, the faults done and the samples."""
@@ -247,8 +289,16 @@ def analyse(runs: list[dict], faults: list[dict], samples: list[dict], soak_s: f
     for f in faults:
         at, end = t0_wall + f["at_s"], t0_wall + f["at_s"] + f["duration_s"]
         rec_s, lost = recovery(at, end, timeline)
-        fault_rows.append({"kind": f["kind"], "at_s": f["at_s"], "duration_s": f["duration_s"], "recovery_s": rec_s,
-                           "steps_lost": lost, "alerts_fired": f.get("alerts_fired", [])})
+        if f["kind"] == "codec_server_down":  # the runs go on without it: recovered once the new version is stored
+            rec_s = f.get("version_stored_s")
+        row = {"kind": f["kind"], "at_s": f["at_s"], "duration_s": f["duration_s"], "recovery_s": rec_s,
+               "steps_lost": lost, "alerts_fired": f.get("alerts_fired", []), "alerts": f.get("alerts", {})}
+        row.update({k: f[k] for k in ("version", "version_stored_s") if k in f})
+        if f.get("version"):  # the first run every agent played with the new version
+            adopted = [float(r["start"]["started_s"]) for r in runs if r["summary"] and r["start"]
+                       and all((v or 0) >= f["version"] for v in r["summary"].get("codec_version_per_agent") or [None])]
+            row["version_adopted_s"] = round(min(adopted) - at, 1) if adopted else None
+        fault_rows.append(row)
         windows.append((at, at + (rec_s if rec_s is not None else math.inf) + 1.0))
     completed = [r for r in runs if r["summary"] and r["summary"].get("reason") == "finished"]
     untouched, untouched_done, cut = 0, 0, 0
@@ -273,12 +323,20 @@ def analyse(runs: list[dict], faults: list[dict], samples: list[dict], soak_s: f
             and all(r["summary"] is not None for r in runs),
             "records_incomplete": [r["run"] for r in runs if not record_complete(r)],
             "info_received_per_run": info, "faults": fault_rows, "rss_growth_pct": rss, "fd_growth": fds,
-            "warmup_s": warmup_s(soak_s), "alerts_not_resolved": alerts_not_resolved, "notes": notes}
+            "warmup_s": warmup_s(soak_s), "alerts_not_resolved": alerts_not_resolved,
+            "alerts_not_fired": [f"{k}:{f['kind']}:{name}" for k, f in enumerate(fault_rows, 1)
+                                 for name, a in f["alerts"].items() if a["fired_s"] is None],
+            "alerts_fired_not_resolved": [f"{k}:{f['kind']}:{name}" for k, f in enumerate(fault_rows, 1)
+                                          for name, a in f["alerts"].items()
+                                          if a["fired_s"] is not None and a["resolved_s"] is None],
+            "notes": notes}
 
 
 def markdown_table(result: dict) -> str:
-    """Returns the per-fault table of a result (docs/RELIABILITY.md): recovery time and steps lost."""
-    lines = ["| # | fault | at (s) | lasted (s) | recovery (s) | steps lost | alerts fired |", "|---|---|---|---|---|---|---|"]
+    """Returns the per-fault table of a result (docs/RELIABILITY.md): recovery time, steps lost, the fault's own alerts
+    (seconds from the fault to firing and to resolved) and every alert that fired."""
+    lines = ["| # | fault | at (s) | lasted (s) | recovery (s) | steps lost | its alerts: fired, resolved (s) | "
+             "alerts fired |", "|---|---|---|---|---|---|---|---|"]
     for k, f in enumerate(result["faults"], 1):
         recovered = "no full step after it" if f["recovery_s"] is None else f"{f['recovery_s']:.2f}"
         by_name: dict[str, list[str]] = {}
@@ -286,9 +344,15 @@ def markdown_table(result: dict) -> str:
             name, _, who = alert.partition(":")
             by_name.setdefault(name, []).append(who)
         alerts = "; ".join(f"{name} ({', '.join(who)})" for name, who in by_name.items()) or "-"
+        own = "; ".join(f"{name.partition(':')[0]} {_s(a['fired_s'])}, {_s(a['resolved_s'])}"
+                        for name, a in f.get("alerts", {}).items()) or "-"
         lines.append(f"| {k} | {f['kind']} | {f['at_s']:.1f} | {f['duration_s']:.1f} | {recovered} | "
-                     f"{f['steps_lost']} | {alerts} |")
+                     f"{f['steps_lost']} | {own} | {alerts} |")
     return "\n".join(lines) + "\n"
+
+
+def _s(seconds: float | None) -> str:
+    return "never" if seconds is None else f"{seconds:.0f}"
 
 
 def log(message: str) -> None:
@@ -476,6 +540,12 @@ class Prometheus:
         with urllib.request.urlopen(f"{self.url}/api/v1/alerts", timeout=5) as r:
             return json.load(r)["data"]["alerts"]
 
+    def query(self, expr: str) -> list[dict]:
+        """Returns the instant vector of a PromQL expression ([{"metric": labels, "value": [t, "v"]}])."""
+        url = f"{self.url}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return json.load(r)["data"]["result"]
+
     def stop(self) -> None:
         terminate([self.proc], grace_s=10.0)
 
@@ -483,6 +553,22 @@ class Prometheus:
 def alert_names(alerts: list[dict], state: str = "firing") -> list[str]:
     return sorted({f"{a['labels'].get('alertname')}:{a['labels'].get('agent', a['labels'].get('instance', ''))}"
                    for a in alerts if a.get("state") == state})
+
+
+def stored_version(folder: Path) -> int:
+    """Returns the newest version the codec server stored under folder (<versions>/<codec>/<v>/), 0 if none."""
+    return max((int(p.parent.name) for p in folder.glob("*/manifest.json") if p.parent.name.isdigit()), default=0)
+
+
+def train_request(swarm: Swarm) -> None:
+    """Puts a `train` request for the swarm's codec as the launcher (the identity that may ask for training)."""
+    import zenoh
+
+    from schemas import keys, wire
+    from schemas.codec import TrainRequest
+
+    with zenoh.open(swarm.client_config("launcher")) as session:
+        session.put(keys.train_key(swarm.options.swarm), wire.encode(TrainRequest(codec=swarm.options.codec)))
 
 
 def _raise_interrupt(*_) -> None:
@@ -518,6 +604,8 @@ class Soak:
         self.last_start: dict[str, float] = {}
         self.noted: set[str] = set()
         self.records_seen: dict[str, float] = {}  # run folder -> started_s of its record, when a fault came
+        self.prometheus_restarts: dict[str, int] | None = None
+        self.net: AgentNetns | None = None
 
     def run(self) -> dict:
         """Returns the result object; writes the results folder as it goes (also when it fails or is interrupted)."""
@@ -526,22 +614,26 @@ class Soak:
         net = swarm = prom = disk = None
         alerts_left: list[str] | None = None
         try:
-            net = AgentNetns().up() if self.root else None
+            net = self.net = AgentNetns().up() if self.root else None
             secrets_dir = self.out / "secrets"
             from commands.secure import init
 
-            if "disk_full" in self.kinds:  # the records on the small disk, the logs beside it (they say why)
-                disk = self.disk = SmallDisk(self.out / "tmpfs").up()
-                (self.out / "logs").mkdir(exist_ok=True)
+            trainer = "codec_server_down" in self.kinds
+            if "disk_full" in self.kinds:  # the metrics service's records on the small disk; the logs and the codec
+                disk = self.disk = SmallDisk(self.out / "tmpfs").up()  # services' folders beside it (other disks)
                 (disk.mount / "swarm").mkdir()
-                (disk.mount / "swarm" / "logs").symlink_to((self.out / "logs").resolve())
+                for beside in ("logs", "codec-versions", "codec-trainer"):
+                    (self.out / beside).mkdir(exist_ok=True)
+                    (disk.mount / "swarm" / beside).symlink_to((self.out / beside).resolve())
             routers = ["tls/localhost:7447"] + ([f"tls/{net.host_ip}:7447"] if net else [])
-            init("soak", 4, secrets_dir, routers)
+            init("soak", 4, secrets_dir, routers, models=REPO / "models" if trainer else None)
             runs = 2 * math.ceil(self.soak_s / self.run_s) + 10  # never reached: the soak stops them at its end
             options = SwarmOptions(agents=4, codec="shred", mode="realtime", duration_s=self.run_s,
                                    iterations=self.iterations, runs=runs, secure=secrets_dir,
                                    out=(disk.mount if disk else self.out) / "swarm",
-                                   log_level="warning", start_timeout_s=90.0, seed=self.seed)
+                                   log_level="warning", start_timeout_s=90.0, seed=self.seed, trainer=trainer,
+                                   train_every=10**6, train_seconds=TRAIN_SECONDS,
+                                   sample_every=3)  # enough plans for a training by the first fault
             swarm = SoakSwarm(options, net)
             swarm.start()
             self.t0, self.t0_wall = time.monotonic(), time.time()
@@ -552,13 +644,17 @@ class Soak:
                     agents = [f"127.0.0.1:{p}" for p in swarm.agent_ports]
                     if net:
                         agents[NETNS_AGENT] = f"{net.inner_ip}:{swarm.agent_ports[NETNS_AGENT]}"
-                    prom = Prometheus(self.out / "prometheus", {"dmpc-agent": agents,
-                                                                "dmpc-metrics": [f"127.0.0.1:{swarm.metrics_port}"]})
+                    jobs = {"dmpc-agent": agents, "dmpc-metrics": [f"127.0.0.1:{swarm.metrics_port}"]}
+                    if trainer:
+                        jobs.update({"dmpc-codec-server": [f"127.0.0.1:{swarm.codec_server_port}"],
+                                     "dmpc-trainer": [f"127.0.0.1:{swarm.trainer_port}"]})
+                    prom = Prometheus(self.out / "prometheus", jobs)
                 except (OSError, RuntimeError) as err:
                     self.notes.append(f"no Prometheus: {err}")
             self._loop(swarm, net, prom)
             if prom is not None:
                 alerts_left = self._alerts_at_end(prom)
+                self.prometheus_restarts = self._restarts_seen(prom, swarm)
         except KeyboardInterrupt:
             self.notes.append(f"interrupted at {time.monotonic() - self.t0:.0f} s")
             log(self.notes[-1])
@@ -618,6 +714,7 @@ class Soak:
                     undo.remove((due, fault))
                     self._undo(swarm, net, fault)
                 self._supervise(swarm, now)
+                self._watch_versions(swarm, now)
                 if now >= next_sample:
                     next_sample = now + SAMPLE_EVERY_S
                     for name, proc in list(swarm.procs.items()):
@@ -651,6 +748,16 @@ class Soak:
     def _inject(self, swarm: Swarm, net: AgentNetns | None, fault: Fault) -> None:
         log(f"{fault.at_s:5.0f} s: fault {fault.kind}" + (f" for {fault.duration_s:g} s" if fault.duration_s else ""))
         entry = {**asdict(fault), "done": True}
+        entry["expect"] = list(EXPECTED_ALERTS.get(fault.kind, ()))
+        if fault.kind == "agent_kill":  # the restart Prometheus must see is this agent's
+            entry["expect"] = [f"DmpcServiceRestarted:127.0.0.1:{swarm.agent_ports[KILLED_AGENT]}"]
+        if fault.kind == "codec_server_down":
+            entry["expect"] = ["DmpcCodecVersionUnconfirmed", f"DmpcServiceRestarted:127.0.0.1:{swarm.codec_server_port}"]
+            entry["version_before"] = stored_version(swarm.out / "codec-versions" / swarm.options.codec)
+            try:  # the trainer trains now; its version comes while the codec server is down
+                train_request(swarm)
+            except Exception as err:  # noqa: BLE001 - a refused request is a figure, not the soak's end
+                entry["error"] = f"{type(err).__name__}: {err}"
         if fault.kind in KILLS:
             for name, started in started_of_records(swarm.out).items():  # the first run that wrote each folder
                 self.records_seen.setdefault(name, started)
@@ -675,6 +782,31 @@ class Soak:
             net.link(True)
         elif fault.kind == "disk_full" and self.disk is not None:
             self.disk.free()
+
+    def _watch_versions(self, swarm: Swarm, now: float) -> None:
+        """Returns nothing; notes when the version a codec_server_down fault waits for is stored by the codec server."""
+        for entry in self.done:
+            if entry["kind"] == "codec_server_down" and "version_stored_s" not in entry and "version_before" in entry:
+                latest = stored_version(swarm.out / "codec-versions" / swarm.options.codec)
+                if latest > entry["version_before"]:
+                    entry["version"], entry["version_stored_s"] = latest, round(now - entry["at_s"], 1)
+                    log(f"{now:5.0f} s: {swarm.options.codec}@{latest} stored by the codec server")
+
+    def _restarts_seen(self, prom: Prometheus, swarm: Swarm) -> dict[str, int] | None:
+        """Returns {service: restarts Prometheus saw over the soak} (changes of process_start_time_seconds)."""
+        names = {f"127.0.0.1:{p}": f"agent-{i}" for i, p in enumerate(swarm.agent_ports)}
+        if self.net is not None:
+            names[f"{self.net.inner_ip}:{swarm.agent_ports[NETNS_AGENT]}"] = f"agent-{NETNS_AGENT}"
+        names.update({f"127.0.0.1:{swarm.metrics_port}": "metrics", f"127.0.0.1:{swarm.codec_server_port}": "codec-server",
+                      f"127.0.0.1:{swarm.trainer_port}": "codec-trainer"})
+        window = int(time.monotonic() - self.t0) + 60
+        try:
+            rows = prom.query(f'changes(process_start_time_seconds{{job=~"dmpc-.*"}}[{window}s])')
+        except (OSError, ValueError, KeyError) as err:
+            self.notes.append(f"restarts from Prometheus: {err}")
+            return None
+        return dict(sorted((names.get(r["metric"].get("instance", ""), r["metric"].get("instance", "?")),
+                            int(float(r["value"][1]))) for r in rows))
 
     def _supervise(self, swarm: Swarm, now: float) -> None:
         """Starts again every service that is down and not held down by a fault, at most once per RESTART_DELAY_S
@@ -707,8 +839,8 @@ class Soak:
             swarm.respawn(name)
 
     def _alerts_at_end(self, prom: Prometheus) -> list[str] | None:
-        """Returns the alerts still firing at the end, after waiting up to 60 s for those of the last fault."""
-        deadline = time.monotonic() + 60.0
+        """Returns the alerts still firing at the end, after waiting up to END_WAIT_S for those of the last fault."""
+        deadline = time.monotonic() + END_WAIT_S
         firing: list[str] | None = None
         while time.monotonic() < deadline:
             try:
@@ -727,6 +859,8 @@ class Soak:
             lo = fault["at_s"]
             hi = min([lo + fault["duration_s"] + 45.0, *(f["at_s"] for f in self.done[k + 1:k + 2])])
             fault["alerts_fired"] = sorted({a for at, names in self.alerts_seen if lo <= at <= hi for a in names})
+            if self.alerts_seen:
+                fault["alerts"] = alert_outcome(fault.get("expect", []), lo, lo + fault["duration_s"], self.alerts_seen)
         if alerts_left is None and self.use_prometheus and not any(n.startswith("no Prometheus") for n in self.notes):
             self.notes.append("alerts_not_resolved: Prometheus's alerts API did not answer at the end")
         result = analyse(runs, self.done, self.samples, self.soak_s, self.t0_wall or time.time(), end_wall,
@@ -734,7 +868,8 @@ class Soak:
         overwritten = overwritten_records(self.records_seen, started_of_records(self.out / "swarm"))
         if overwritten:
             result["records_complete"] = False
-        return {**result, "records_overwritten": overwritten, "restarts": dict(sorted(self.restarts.items()))}
+        return {**result, "records_overwritten": overwritten, "restarts": dict(sorted(self.restarts.items())),
+                "restarts_prometheus": self.prometheus_restarts}
 
 
 def cli(argv: list[str] | None = None) -> int:

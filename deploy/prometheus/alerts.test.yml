@@ -117,3 +117,85 @@ tests:
           - exp_labels: {severity: warning, job: dmpc-simulator, instance: "172.18.0.9:9100"}
             exp_annotations:
               summary: "dmpc-simulator target 172.18.0.9:9100 does not answer Prometheus"
+  # The soak's faults (issue 28): a restart, lost step records, an unfinished run, a full disk, garbage, a version
+  # published while no codec server runs. Each fires on its series and resolves once the window has passed.
+  - interval: 5s
+    input_series:
+      - series: 'process_start_time_seconds{job="dmpc-agent", instance="127.0.0.1:9101"}'
+        values: '100+0x3 200+0x80'
+      - series: 'process_start_time_seconds{job="dmpc-agent", instance="127.0.0.1:9102"}'
+        values: '100+0x83'
+      - series: 'dmpc_swarm_steps_lost_total{swarm="lab", codec="shred", codec_version="1"}'
+        values: '0+0x3 12+0x80'
+      - series: 'dmpc_swarm_runs_total{swarm="lab", codec="shred", codec_version="1", reason="finished"}'
+        values: '0+1x83'
+      - series: 'dmpc_swarm_runs_total{swarm="lab", codec="shred", codec_version="1", reason="unfinished"}'
+        values: '0+0x3 1+0x80'
+      - series: 'dmpc_swarm_record_write_errors_total{swarm="lab", codec="shred", codec_version="1"}'
+        values: '0+0x3 5+5x4 25+0x75'
+      - series: 'dmpc_plans_received_total{swarm="lab", codec="shred", agent="0", peer="2", outcome="invalid"}'
+        values: '0+0x3 100+0x80'
+      - series: 'dmpc_plans_received_total{swarm="lab", codec="shred", agent="0", peer="2", outcome="in_time"}'
+        values: '0+50x83'
+      - series: 'dmpc_trainer_unconfirmed_version{swarm="lab", codec="shred"}'
+        values: '0+0x3 3+0x10 0+0x70'
+    alert_rule_test:
+      - alertname: DmpcServiceRestarted
+        eval_time: 30s
+        exp_alerts:
+          - exp_labels: {severity: warning, job: dmpc-agent, instance: "127.0.0.1:9101"}
+            exp_annotations:
+              summary: "dmpc-agent 127.0.0.1:9101 restarted in the last 2 minutes"
+      - alertname: DmpcServiceRestarted
+        eval_time: 3m
+        exp_alerts: []
+      - alertname: DmpcStepsLost
+        eval_time: 30s
+        exp_alerts:
+          - exp_labels: {severity: warning, swarm: lab, codec: shred, codec_version: "1"}
+            exp_annotations:
+              summary: "swarm lab lost step records in the last minute"
+              description: "The simulator made them but they never reached the metrics service: the router or a link was down."
+      - alertname: DmpcStepsLost
+        eval_time: 2m
+        exp_alerts: []
+      - alertname: DmpcRunUnfinished
+        eval_time: 30s
+        exp_alerts:
+          - exp_labels: {severity: warning, swarm: lab, codec: shred, codec_version: "1", reason: unfinished}
+            exp_annotations:
+              summary: "swarm lab: a run ended unfinished in the last 5 minutes"
+      - alertname: DmpcRunUnfinished
+        eval_time: 6m
+        exp_alerts: []
+      - alertname: DmpcRecordWriteFailing
+        eval_time: 30s
+        exp_alerts:
+          - exp_labels: {severity: critical, swarm: lab, codec: shred, codec_version: "1"}
+            exp_annotations:
+              summary: "swarm lab: the run record cannot be written (disk full?)"
+              description: "The lines wait in the metrics service's memory and are written once there is space; a restart of it loses them."
+      - alertname: DmpcRecordWriteFailing
+        eval_time: 3m
+        exp_alerts: []
+      - alertname: DmpcInvalidMessages
+        eval_time: 30s
+        exp_alerts:
+          - exp_labels: {severity: warning, swarm: lab}
+            exp_annotations:
+              summary: "swarm lab: malformed messages dropped in the last minute"
+      - alertname: DmpcInvalidMessages
+        eval_time: 2m
+        exp_alerts: []
+      - alertname: DmpcCodecVersionUnconfirmed
+        eval_time: 25s
+        exp_alerts: []
+      - alertname: DmpcCodecVersionUnconfirmed
+        eval_time: 55s
+        exp_alerts:
+          - exp_labels: {severity: warning, swarm: lab, codec: shred}
+            exp_annotations:
+              summary: "shred@3 of swarm lab is published but not served"
+      - alertname: DmpcCodecVersionUnconfirmed
+        eval_time: 2m
+        exp_alerts: []

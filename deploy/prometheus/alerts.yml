@@ -44,3 +44,60 @@ groups:
           severity: warning
         annotations:
           summary: "agent {{ $labels.agent }} ({{ $labels.swarm }}): iteration p99 {{ $value | humanizeDuration }} is over its budget"
+
+      # A scraped service whose process started again (a crash, a kill, its host restarting) within 2 minutes:
+      # the restart policy brought it back, and someone should know why it went.
+      - alert: DmpcServiceRestarted
+        expr: changes(process_start_time_seconds{job=~"dmpc-.*"}[2m]) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.job }} {{ $labels.instance }} restarted in the last 2 minutes"
+
+      # Steps whose records never reached the metrics service (the router or a link was down): `lost` lines in the
+      # run record. Resolves a minute after the last one.
+      - alert: DmpcStepsLost
+        expr: increase(dmpc_swarm_steps_lost_total[1m]) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "swarm {{ $labels.swarm }} lost step records in the last minute"
+          description: "The simulator made them but they never reached the metrics service: the router or a link was down."
+
+      # A run that ended without the simulator's stop message (the simulator died or was restarted mid-run).
+      - alert: DmpcRunUnfinished
+        expr: increase(dmpc_swarm_runs_total{reason!="finished"}[5m]) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "swarm {{ $labels.swarm }}: a run ended {{ $labels.reason }} in the last 5 minutes"
+
+      # The metrics service cannot write its run records (a full disk): they wait in its memory meanwhile.
+      - alert: DmpcRecordWriteFailing
+        expr: increase(dmpc_swarm_record_write_errors_total[1m]) > 0
+        labels:
+          severity: critical
+        annotations:
+          summary: "swarm {{ $labels.swarm }}: the run record cannot be written (disk full?)"
+          description: "The lines wait in the metrics service's memory and are written once there is space; a restart of it loses them."
+
+      # Malformed messages counted and dropped by the metrics service or the agents: a broken or hostile client.
+      - alert: DmpcInvalidMessages
+        expr: |
+          sum by (swarm) (increase(dmpc_swarm_invalid_messages_total[1m])) > 0
+            or sum by (swarm) (increase(dmpc_plans_received_total{outcome="invalid"}[1m])) > 0
+            or sum by (swarm) (increase(dmpc_invalid_messages_total[1m])) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "swarm {{ $labels.swarm }}: malformed messages dropped in the last minute"
+
+      # A codec version the trainer published that no codec server has announced for 30 s (the server is down):
+      # the trainer puts it again, backing off, until one does.
+      - alert: DmpcCodecVersionUnconfirmed
+        expr: dmpc_trainer_unconfirmed_version > 0
+        for: 30s
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.codec }}@{{ $value }} of swarm {{ $labels.swarm }} is published but not served"

@@ -6,8 +6,8 @@
 `codec/<name>` is answered with the latest version of the bundle, `codec/<name>@<v>` with version v
 (services/codec_server/store.py: the shipped models/ are version 1), `codec/*` with one reply per
 codec (its latest), an unknown name with an error reply. `codec-version/<name>` answers (and, when a
-version is added, announces) the latest version as a CodecVersion message; agents fetch a newer one
-at their next run boundary. With `--versions DIR` the server stores uploads on `codec-upload/<name>`
+version is added, and once at start, announces) the latest version as a CodecVersion message; agents
+fetch a newer one at their next run boundary. With `--versions DIR` the server stores uploads on `codec-upload/<name>`
 (the live trainer's new versions) once checked: the next version number, files matching the manifest,
 the swarm's signature when `--codec-public-key` is set, finite output on probe plans. A refused upload
 is counted (`dmpc_codec_uploads_total{result}`) and logged, and nothing is stored.
@@ -48,6 +48,12 @@ class CodecServer(Node):
                            session.declare_queryable(keys.codec_key(swarm, "*"), self._on_bundle_query)]
         for name in store.names():
             LATEST.labels(swarm, name).set(store.latest(name))
+
+    def announce_all(self) -> None:
+        """Returns nothing; announces the latest version of every codec (at start: a trainer whose upload came while
+        no server listened learns that this one lacks it and puts it again)."""
+        for name in self.store.names():
+            self.session.put(keys.codec_version_key(self.swarm, name), wire.encode(self.store.announcement(name)))
 
     def _hits(self, asked: zenoh.KeyExpr) -> list[tuple[str, int | None]]:
         """Returns (name, version or None for the latest) of every bundle a query asks for."""
@@ -118,6 +124,7 @@ def main(config: CodecServerConfig, stop: threading.Event | None = None) -> int:
             log.warning("uploads are stored without a signature check (no --codec-public-key)")
         token = session.liveliness().declare_token(keys.alive_key(config.swarm, "codec-server", 0))
         server = CodecServer(session, config.swarm, store, log, public_key)
+        server.announce_all()
         try:
             while not stop.is_set():
                 server.wait(time.monotonic() + 0.2, stop.is_set)

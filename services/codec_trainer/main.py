@@ -15,7 +15,9 @@ constructor (training/live.py). The new bundle is exported to ONNX with the pari
 training/export.py, gets weights.npz and the manifest fields version (the latest announced on
 `codec-version/<name>` or served, plus 1), parent, provenance and validation_loss, is signed with
 `--codec-signing-key`, loaded and probed (training/bundle.py), and put on `codec-upload/<name>` for the
-codec server. A bad one (non-finite losses or weights, failed parity, unloadable; with `--max-loss-ratio`,
+codec server, and put again (after 5 s, backing off to 30 s, and at once when a codec server announces an
+older version, as one does when it starts) until the server announces it: a put while the server is
+down reaches no one. A bad one (non-finite losses or weights, failed parity, unloadable; with `--max-loss-ratio`,
 worse than its parent on the same plans; too large) is counted in dmpc_trainer_bundles_rejected_total{reason}
 and not published.
 
@@ -62,6 +64,7 @@ from training.live import Parent, Skipped, Stopped, fit_new_version
 BOX_SLACK = 2.0  # a plan beyond twice the input box is hostile, not a plan (as the agents judge decoded plans)
 STOP_POLL_S = 0.1  # serve looks at the stop flag at least this often
 MAX_RUNS = 256  # runs remembered (started or stopped), oldest forgotten
+RESEND_FIRST_S, RESEND_MAX_S = 5.0, 30.0  # an upload the codec server has not announced is put again, backing off
 MAX_SEEN = 20_000  # (swarm, run, agent, t, p) of recent plans, to record each plan once (duplicates come within a step)
 
 # Every metric has the labels `swarm` and `codec` (the trained codec's name).
@@ -80,6 +83,10 @@ TRAININGS = Counter("dmpc_trainer_trainings_total", "Training rounds, by outcome
 PUBLISHED = Counter("dmpc_trainer_versions_published_total", "Codec versions put on codec-upload/<name>", IDS)
 PUBLISHED_VERSION = Gauge("dmpc_trainer_published_version", "Version of the last published bundle", IDS)
 ANNOUNCED_VERSION = Gauge("dmpc_trainer_announced_version", "Latest version the codec server announced", IDS)
+UNCONFIRMED_VERSION = Gauge("dmpc_trainer_unconfirmed_version", "Version published that the codec server has not "
+                            "announced yet (0: none waits)", IDS)
+RESENT = Counter("dmpc_trainer_uploads_resent_total", "Uploads put again because the codec server had not announced "
+                 "them (it was down or did not hear them)", IDS)
 REJECTED = Counter("dmpc_trainer_bundles_rejected_total", "Trained bundles not published, by reason", [*IDS, "reason"])
 RUN_MESSAGES = Counter("dmpc_trainer_run_messages_total", "Run start and stop messages taken (once per run)",
                        [*IDS, "command"])
@@ -107,6 +114,9 @@ class TrainerNode(Node):
         self.stops_since_training = 0
         self.trigger: tuple[str, bool] | None = None  # (why, from_scratch) of the next training
         self.announced = 0  # the latest version the codec server announced
+        # The last upload until the codec server announces it: (version, bundle, monotonic time of the next put, delay).
+        # A put while the server is down reaches no one, so the version would be lost (issue 28's soak).
+        self.unconfirmed: tuple[int, bytes, float, float] | None = None
         for source in ("sample", "plan"):
             RECORDED.labels(*self.ids, source)
         for outcome in ("published", "rejected", "skipped", "stopped"):
@@ -114,6 +124,8 @@ class TrainerNode(Node):
         for command in ("start", "stop"):
             RUN_MESSAGES.labels(*self.ids, command)
         PUBLISHED.labels(*self.ids)
+        RESENT.labels(*self.ids)
+        UNCONFIRMED_VERSION.labels(*self.ids).set(0)
         self._gauges(shards_changed=True)
         log.info("dataset %s: %d plans loaded from %d shards", config.data, loaded, len(self.dataset.shards()))
         swarm = config.swarm
@@ -234,6 +246,41 @@ class TrainerNode(Node):
             raise wire.WireError(f"version announcement of {msg.name!r} on codec-version/{self.config.codec}")
         self.announced = max(self.announced, msg.version)
         ANNOUNCED_VERSION.labels(*self.ids).set(self.announced)
+        self._confirm()
+        if self.unconfirmed is not None and msg.version < self.unconfirmed[0]:  # a codec server (back) without it
+            version, data, _, delay = self.unconfirmed
+            self.unconfirmed = (version, data, time.monotonic(), delay)
+
+    def _confirm(self) -> None:
+        """Returns nothing; forgets the waiting upload once the codec server announced its version (or a later one)."""
+        if self.unconfirmed is not None and self.announced >= self.unconfirmed[0]:
+            self.log.info("codec server announced %s@%d", self.config.codec, self.announced)
+            self.unconfirmed = None
+            UNCONFIRMED_VERSION.labels(*self.ids).set(0)
+
+    def resend_due(self, now: float) -> None:
+        """Returns nothing; asks the codec server for its latest version and, if the waiting upload is not announced
+        yet, puts it again (the server refuses a version it already has, so a put twice stores once)."""
+        if self.unconfirmed is None or now < self.unconfirmed[2]:
+            return
+        version, data, _, delay = self.unconfirmed
+        if self.config.codec_query_timeout_s > 0:
+            for reply in self.session.get(keys.codec_version_key(self.config.swarm, self.config.codec),
+                                          timeout=self.config.codec_query_timeout_s):
+                if reply.ok is not None:
+                    try:
+                        self._on_version(wire.decode(reply.ok.payload.to_bytes(), CodecVersion))
+                    except wire.WireError as err:
+                        INVALID.labels(*self.ids, "version").inc()
+                        log_dropped(self.log, "version", err)
+            if self.unconfirmed is None:
+                return
+        self.session.put(keys.codec_upload_key(self.config.swarm, self.config.codec), data,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+        RESENT.labels(*self.ids).inc()
+        delay = min(2 * delay, RESEND_MAX_S)
+        self.log.warning("%s@%d not announced yet: put again (next in %.0f s)", self.config.codec, version, delay)
+        self.unconfirmed = (version, data, time.monotonic() + delay, delay)
 
     # --- training, on the main thread between waits ---
     def parent(self) -> Parent | None:
@@ -298,6 +345,9 @@ class TrainerNode(Node):
                          congestion_control=zenoh.CongestionControl.BLOCK)
         PUBLISHED.labels(*self.ids).inc()
         PUBLISHED_VERSION.labels(*self.ids).set(version)
+        self.unconfirmed = (version, data, time.monotonic() + RESEND_FIRST_S, RESEND_FIRST_S)
+        UNCONFIRMED_VERSION.labels(*self.ids).set(version)
+        self._confirm()  # announced while it trained (another trainer's): nothing waits
         TRAININGS.labels(*self.ids, "published").inc()
         self.log.info("published %s@%d (%s, %d plans of %d runs, validation MSE %.3e, parent %s)", self.config.codec,
                       version, why, manifest["provenance"]["sequences"], manifest["provenance"]["runs"],
@@ -315,6 +365,7 @@ class TrainerNode(Node):
         """Records plans and trains when asked until stopped; returns the exit code."""
         while not self.stopping.is_set():
             self.wait(time.monotonic() + STOP_POLL_S, lambda: self.trigger is not None or self.stopping.is_set())
+            self.resend_due(time.monotonic())
             if self.trigger is not None and not self.stopping.is_set():
                 (why, from_scratch), self.trigger = self.trigger, None
                 self.train_round(why, from_scratch)

@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 from prometheus_client import Counter, Gauge
@@ -24,9 +25,10 @@ from schemas.messages import AgentStats, RunControl, StepRecord
 from services.common.node import MAX_QUEUED, Event, Node, Presence, Received
 from services.common.settings import log_dropped, run_cli, service_session
 from services.metrics.config import MetricsConfig
-from services.metrics.record import RunRecord
+from services.metrics.record import AppendFile, RunRecord
 
 STATS_GRACE_S = 1.0  # after the stop message, wait this long for the agents' last statistics
+RETRY_WRITES_S = 1.0  # a finished run's record that waits for disk space is tried again this often
 STOP_POLL_S = 0.1  # serve looks at the stop flag and the grace periods at least this often
 
 # Every metric has the labels `swarm` and `codec` (the current run's; "none" before the first run), so that two
@@ -40,6 +42,10 @@ SWARM_INVALID = Counter("dmpc_swarm_invalid_messages_total", "Malformed messages
 SWARM_RUNS = Counter("dmpc_swarm_runs_total", "Runs recorded, by how they ended", [*IDS, "reason"])
 SWARM_AGENT_UP = Gauge("dmpc_swarm_agent_up", "1 while the agent's liveliness token is visible, 0 once it is gone "
                        "(agents of the last run and agents ever seen)", [*IDS, "agent"])
+SWARM_STEPS_LOST = Counter("dmpc_swarm_steps_lost_total", "Steps the simulator made whose record never came (router or "
+                           "link down), written as `lost` lines", IDS)
+SWARM_RECORD_WRITE_ERRORS = Counter("dmpc_swarm_record_write_errors_total", "Writes of the run record that failed "
+                                    "(full disk): the lines wait in memory", IDS)
 GAUGES = (SWARM_INFO_RECEIVED, SWARM_VALUE_FUNCTION, SWARM_TIME_STEP, SWARM_AGENTS_ALIVE, SWARM_AGENT_UP)
 
 
@@ -62,7 +68,13 @@ class MetricsNode(Node):
         self.done = 0  # runs recorded
         self.ids = (config.swarm, "none", "1")  # IDS: the current run's codec, and the newest version its agents use
         self.known: set[str] = set()  # agent ids of the last run and every agent ever alive
+        self.folders_used: set[Path] = set()  # run folders this process has recorded into
+        self.counted: dict[int, tuple[int, int]] = {}  # id(open record) -> (lost steps, failed writes) counted so far
+        self.unwritten: list[AppendFile] = []  # files of finished runs whose last bytes wait for space (a full disk)
+        self.retry_at = 0.0
         SWARM_AGENTS_ALIVE.labels(*self.ids).set(0)
+        SWARM_STEPS_LOST.labels(*self.ids)  # at 0 from the start, so that increase() sees the first ones
+        SWARM_RECORD_WRITE_ERRORS.labels(*self.ids)
         swarm = config.swarm
         self.subscribe("run", keys.run_key(swarm))
         self.subscribe("stats", keys.stats_key(swarm))  # the agents' AgentStats and the simulator's StepRecord
@@ -135,12 +147,25 @@ class MetricsNode(Node):
             self.known |= {str(i) for i in range(len(msg.scenario.formation))}
             self._relabel(msg.codec, "1")
             self._agents_up()
-            folder = self.config.out if self.config.flat else self.config.out / msg.run_id
+            folder = self._fresh_folder(self.config.out if self.config.flat else self.config.out / msg.run_id)
             self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
             self.log.info("recording run %s into %s", msg.run_id, folder)
         elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id and not self._misfit(rec, msg):
             self.run_over = True
             self.stop_msg, self.stop_at = msg, time.monotonic() + STATS_GRACE_S
+
+    def _fresh_folder(self, folder: Path) -> Path:
+        """Returns `folder`, or `<folder>.<k>` for the first free k if this process recorded into it already: a
+        restarted simulator numbers its runs from <run id>-0 again, and its second soak-0 must not replace the
+        first one's record (issue 28)."""
+        chosen, k = folder, 0
+        while chosen in self.folders_used or (k and chosen.exists()):
+            k += 1
+            chosen = folder.with_name(f"{folder.name}.{k}")
+        if k:
+            self.log.warning("run folder %s holds an earlier run of this id; recording into %s", folder, chosen)
+        self.folders_used.add(chosen)
+        return chosen
 
     def _on_step(self, step: StepRecord) -> None:
         rec = self.record
@@ -148,11 +173,23 @@ class MetricsNode(Node):
             if self._misfit(rec, step):
                 return
             rec.step(step)
+            self._count(rec)
             self.last_t = step.t
             SWARM_TIME_STEP.labels(*self.ids).set(step.t)
             SWARM_VALUE_FUNCTION.labels(*self.ids).set(rec.value_of(step))
         elif self.closing and step.run_id == self.closing[0].start.run_id and not self._misfit(self.closing[0], step):
             self.closing[0].step(step)
+            self._count(self.closing[0])
+
+    def _count(self, rec: RunRecord) -> None:
+        """Returns nothing; adds the record's new lost steps and failed writes to their counters."""
+        lost, errors = rec.lost, rec.record.errors + rec.trajectory.errors
+        counted = self.counted.get(id(rec), (0, 0))
+        if lost > counted[0]:
+            SWARM_STEPS_LOST.labels(*self.ids).inc(lost - counted[0])
+        if errors > counted[1]:
+            SWARM_RECORD_WRITE_ERRORS.labels(*self.ids).inc(errors - counted[1])
+        self.counted[id(rec)] = (lost, errors)
 
     def _on_agent_stats(self, stats: AgentStats) -> None:
         rec = self.record
@@ -183,6 +220,8 @@ class MetricsNode(Node):
         for gauge in GAUGES:
             gauge.clear()
         self.ids = (self.config.swarm, codec, version)
+        SWARM_STEPS_LOST.labels(*self.ids)  # the counters' new series at 0, so that increase() sees their first steps
+        SWARM_RECORD_WRITE_ERRORS.labels(*self.ids)
 
     def _agents_up(self) -> None:
         """Returns nothing; sets the alive count and one up/down series per known agent."""
@@ -194,6 +233,9 @@ class MetricsNode(Node):
     def _finish(self, record: RunRecord, stop: RunControl | None) -> dict:
         """Writes a run's summary (with its stop message, if one came); returns it."""
         summary = record.finish(stop)
+        self._count(record)
+        self.counted.pop(id(record), None)
+        self.unwritten += record.unwritten
         SWARM_RUNS.labels(*self.ids, stop.reason if stop else "unfinished").inc()
         self.log.info("run %s recorded: %d steps, info received %.3f", summary["run_id"], summary["steps"],
                       summary["info_received"])
@@ -221,6 +263,9 @@ class MetricsNode(Node):
                 self._close_previous()
             if self.stop_at is not None and now >= self.stop_at and self.record:
                 self._close_run()
+            if self.unwritten and now >= self.retry_at:  # finished runs' records that wait for disk space
+                self.retry_at = now + RETRY_WRITES_S
+                self.unwritten = [f for f in self.unwritten if not f.close()]
             if self._runs_done():
                 return 0
         self.close_all()
@@ -243,6 +288,9 @@ class MetricsNode(Node):
         self._close_previous()
         if self.record:
             self._close_run()
+        self.unwritten = [f for f in self.unwritten if not f.close()]
+        for f in self.unwritten:  # the disk is still full as the service stops: say what is lost
+            self.log.error("%s: %d bytes never written (no space)", f.path, len(f.backlog))
 
 
 def main(config: MetricsConfig) -> int:

@@ -8,14 +8,19 @@ that step), `lost` (a step the simulator made that never reached this service, e
 was down, with its cause), `event` (an agent vanished or came back), `summary` (the last line, the
 same object as summary.json). Every step of a finished run is a `step` or a `lost` line (issue 28).
 trajectory.csv has the header and number format of `dmpc simulate`'s run folders.
+
+A full disk stops no record (issue 28): the lines that could not be written wait in memory (up to
+MAX_BACKLOG_BYTES per file) and go first, in order, once there is space again, also after the run ended
+(`RunRecord.unwritten`: the metrics service tries them again every second); the summary counts the
+failed writes (`record_write_errors`) and the lines dropped beyond the bound (`record_lines_dropped`).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from collections import deque
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 
@@ -30,6 +35,53 @@ from services.common.runs import TRAJECTORY_HEADER, summary_dict
 # simulator's step record by up to this many steps (2 s at dt = 0.25 s, e.g. on a loaded machine) still
 # land in their own step's line.
 LAG_STEPS = 8
+MAX_BACKLOG_BYTES = 64 * 1024 * 1024  # per file: what a full disk may keep waiting in memory
+
+log = logging.getLogger(__name__)
+
+
+class AppendFile:
+    """A file written line by line that survives a full disk: unwritten bytes wait in memory, oldest first.
+
+    Unbuffered, so no hidden buffer holds (and later repeats) half of a failed write: `write` returns True once
+    everything given so far is on disk, False while some waits (ENOSPC, EDQUOT, EIO, or the file not yet created).
+    """
+
+    def __init__(self, path: Path, max_backlog: int = MAX_BACKLOG_BYTES):
+        self.path, self.max_backlog = path, max_backlog
+        self.raw = None
+        self.backlog = bytearray()
+        self.errors = 0  # writes (or opens) that failed
+        self.dropped = 0  # lines refused because the backlog was full
+        self.write("")  # creates the file now when it can: an empty record shows the run began
+
+    def write(self, text: str) -> bool:
+        data = text.encode()
+        if len(self.backlog) + len(data) > self.max_backlog:
+            self.dropped += 1
+        else:
+            self.backlog += data
+        try:
+            if self.raw is None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self.raw = open(self.path, "wb", buffering=0)
+            while self.backlog:
+                written = self.raw.write(self.backlog)
+                del self.backlog[:written]
+        except OSError as err:
+            self.errors += 1
+            if self.errors == 1 or self.errors % 1000 == 0:
+                log.warning("cannot write %s (%s); %d bytes wait in memory", self.path, err, len(self.backlog))
+            return False
+        return True
+
+    def close(self) -> bool:
+        """Returns True once everything is written and the file closed; False while some still waits (call again)."""
+        if not self.write(""):
+            return False
+        if self.raw is not None:
+            self.raw.close()
+        return True
 
 
 class RunRecord:
@@ -37,13 +89,11 @@ class RunRecord:
 
     def __init__(self, folder: Path, start: RunControl):
         self.folder, self.start = folder, start
-        folder.mkdir(parents=True, exist_ok=True)
         n = start.scenario.initial.shape[0]
         self.agents = n
-        self.record: IO[str] = open(folder / "record.jsonl", "w")
-        self.trajectory: IO[str] = open(folder / "trajectory.csv", "w")
+        self.record = AppendFile(folder / "record.jsonl")
+        self.trajectory = AppendFile(folder / "trajectory.csv")
         self.trajectory.write(",".join(TRAJECTORY_HEADER) + "\n")
-        self.trajectory.flush()
         self.steps: list[StepRecord] = []
         self.latest: dict[int, AgentStats] = {}  # agent -> newest statistics
         self.by_step: dict[int, dict[int, AgentStats]] = {}
@@ -51,11 +101,11 @@ class RunRecord:
         self.pending: deque[StepRecord] = deque()  # written LAG_STEPS steps later (their agent stats may lag)
         self.written = -1  # the last step t accounted for in record.jsonl (a step or a lost line)
         self.lost = 0
+        self.unwritten: list[AppendFile] = []  # after finish: the files whose last bytes wait for space
         self._line({"type": "start", **start.model_dump(mode="json")})
 
     def _line(self, obj: dict) -> None:
         self.record.write(json.dumps(obj) + "\n")
-        self.record.flush()
 
     def fits(self, msg: StepRecord | AgentStats | RunControl) -> bool:
         """Returns whether a valid message of this run is of its N robots (one of another N would break the record)."""
@@ -79,11 +129,11 @@ class RunRecord:
             self._write_step(self.pending.popleft())
         self.steps.append(record)
         value = self.value_of(record)
+        rows = []
         for i in range(self.agents):
             numbers = (*record.poses[i], *record.inputs[i], value)
-            self.trajectory.write(",".join([str(record.t), f"{record.t * DT_S:.2f}", str(i),
-                                            *(f"{x:.17g}" for x in numbers)]) + "\n")
-        self.trajectory.flush()
+            rows.append(",".join([str(record.t), f"{record.t * DT_S:.2f}", str(i), *(f"{x:.17g}" for x in numbers)]))
+        self.trajectory.write("\n".join(rows) + "\n")
 
     def value_of(self, record: StepRecord) -> float:
         # The value function of the step as `dmpc simulate` logs it: agent 0's, else the first one reported.
@@ -121,9 +171,9 @@ class RunRecord:
             self._mark_lost(stop.steps_done, "not received (the bus lost it: router or link down)")
         summary = self.summary(stop)
         self._line({"type": "summary", **summary})
-        (self.folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        self.record.close()
-        self.trajectory.close()
+        summary_file = AppendFile(self.folder / "summary.json")
+        summary_file.write(json.dumps(summary, indent=2) + "\n")
+        self.unwritten = [f for f in (self.record, self.trajectory, summary_file) if not f.close()]
         return summary
 
     def summary(self, stop: RunControl | None) -> dict:
@@ -150,7 +200,10 @@ class RunRecord:
         plan_bytes = max((s.plan_bytes for s in self.latest.values()), default=None)
         return summary_dict(result, {
             "plan_bytes": plan_bytes, "mode": start.mode, "run_id": start.run_id, "steps_lost": self.lost,
-            "steps_planned": start.steps, "reason": stop.reason if stop else "no stop message (simulator gone)",
+            "steps_planned": start.steps,
+            "record_write_errors": self.record.errors + self.trajectory.errors,
+            "record_lines_dropped": self.record.dropped + self.trajectory.dropped,
+            "reason": stop.reason if stop else "no stop message (simulator gone)",
             "lost_agents": stop.lost if stop else sorted({e["agent"] for e in self.events
                                                           if e["event"] == "agent_lost"}),
             "late_per_agent": [int(x) for x in outcomes.late],

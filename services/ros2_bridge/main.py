@@ -20,7 +20,6 @@ decoding and the puts happen on the main thread, in `serve`. The mapping (`mirro
 
 from __future__ import annotations
 
-import math
 import signal
 import sys
 import threading
@@ -37,18 +36,17 @@ from schemas import keys, ros2, wire
 from schemas.messages import Input, RunControl, State
 from schemas.ros2 import (
     Header,
-    Point,
-    Pose,
     PoseArray,
     PoseStamped,
-    Quaternion,
     RosDistro,
     TFMessage,
-    Time,
     Transform,
     TransformStamped,
     Twist,
     Vector3,
+    pose_of,
+    stamp_of,
+    twist_of,
 )
 from services.common.node import MAX_QUEUED, Event, Node, Received
 from services.common.settings import log_dropped, run_cli, service_session
@@ -69,32 +67,6 @@ INVALID = Counter("dmpc_ros2_invalid_messages_total", "Malformed swarm messages 
 
 
 # --- the mapping: swarm messages -> ROS messages, pure ---
-
-
-def stamp_of(seconds: float) -> Time:
-    """Returns the ROS time of `seconds` since the UNIX epoch (nanoseconds rounded; never nanosec = 10^9)."""
-    sec = math.floor(seconds)
-    nanosec = round((seconds - sec) * 1e9)  # the fraction is exact; seconds * 1e9 would lose the last digits
-    if nanosec == 1_000_000_000:
-        sec, nanosec = sec + 1, 0
-    return Time(sec=int(sec), nanosec=int(nanosec))
-
-
-def quaternion_of(theta: float) -> Quaternion:
-    """Returns the rotation by `theta` (rad) about z."""
-    return Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2.0), w=math.cos(theta / 2.0))
-
-
-def pose_of(pose: Any) -> Pose:
-    """Returns the ROS pose of a swarm pose (x, y, theta): z = 0, the heading as a rotation about z."""
-    x, y, theta = (float(v) for v in pose)
-    return Pose(position=Point(x=x, y=y, z=0.0), orientation=quaternion_of(theta))
-
-
-def twist_of(u: Any) -> Twist:
-    """Returns the Twist of an applied input u = (v, omega): forward speed on x, turn rate about z."""
-    v, omega = (float(x) for x in u)
-    return Twist(linear=Vector3(x=v), angular=Vector3(z=omega))
 
 
 def robot_frame(swarm: str, robot: int) -> str:

@@ -11,7 +11,8 @@ applies them to the plant and publishes the step record on `stats/simulator`. Ti
 - realtime: a tick every dt on the wall clock; an agent whose input missed the tick keeps its
   previous input (zero before the first), an agent that vanished gets zero.
 Zenoh callbacks only queue the samples (services.common.node); inputs are decoded and checked on the main
-thread, and a malformed one is counted (`invalid_inputs`) and dropped.
+thread, and a malformed one is counted (`invalid_inputs`) and dropped. With `--plant ros2` the robots are real, on
+ROS 2 (services/simulator/ros2_plant.py): a robot whose pose goes stale ends the run, every robot commanded zero.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
 from services.common.node import MAX_QUEUED, Event, Node, Presence, Received
 from services.common.settings import log_dropped, run_cli, service_session
 from services.simulator.config import SimulatorConfig
+from services.simulator.ros2_plant import PoseStale, Ros2Plant
 
 RESEND_S = 2.0
 SETTLE_S = 0.3  # between the run message and the first state, so every agent has set up the run
@@ -64,6 +66,7 @@ class SimulatorNode(Node):
         self.queryable = session.declare_queryable(keys.run_key(swarm), self._on_query)
         self.subscribe("input", keys.input_key(swarm))
         self.watch_alive(keys.alive_key(swarm))
+        self.ros2 = Ros2Plant(config, session, log) if config.plant == "ros2" else None  # lives as long as the node
 
     def _on_query(self, query: zenoh.Query) -> None:  # on a Zenoh thread: reads one reference, no state changes
         current = self.current
@@ -141,7 +144,7 @@ class SimulatorNode(Node):
         self.run_pub.put(wire.encode(start))
         self.log.info("run %s started: N=%d, %d steps, %s", run_id, cfg.agents, steps, cfg.timing)
         time.sleep(SETTLE_S)
-        plant = make_plant(cfg.plant, scenario.initial)
+        plant = self.ros2.begin(scenario.initial, cfg.codec) if self.ros2 else make_plant(cfg.plant, scenario.initial)
         self.lost = []
         last_inputs = np.zeros((cfg.agents, 2))
         epoch = time.monotonic()
@@ -151,7 +154,11 @@ class SimulatorNode(Node):
                 reason = "interrupted"
                 break
             self.t, self.inputs = t, {}
-            poses = plant.poses.copy()
+            try:
+                poses = plant.poses.copy()
+            except PoseStale as err:  # the ros2 plant has sent every robot zero
+                reason = str(err)
+                break
             state = State(run_id=run_id, t=t, time_s=t * DT_S, poses=poses, sent_s=time.time())
             self.state_pub.put(wire.encode(state))
             if cfg.timing == "sync":
@@ -177,6 +184,8 @@ class SimulatorNode(Node):
             if done % max(1, steps // 10) == 0 or done == steps:
                 self.log.info("step %d/%d J=%.3e missing %s", done, steps, values[0], missing)
         self.t = -1
+        if self.ros2:
+            self.ros2.halt()  # zero commands, whatever ended the run
         stop = start.model_copy(update={"command": "stop", "steps_done": done, "reason": reason,
                                         "lost": sorted({a for a, _ in self.lost}), "final_poses": plant.poses.copy()})
         self.current = None
@@ -226,6 +235,8 @@ def main(config: SimulatorConfig) -> int:
         except KeyboardInterrupt:
             return 130
         finally:
+            if node.ros2:
+                node.ros2.close()
             token.undeclare()
     return 0
 
