@@ -12,11 +12,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from dmpc.onnx_codec import OnnxCodec  # noqa: E402
 from training.export import decoder_model, encoder_model, export, parity  # noqa: E402
 from training.models import NAMES, Arch, Codec, anchor_zero, parse_name  # noqa: E402
 from training.train import Data, evaluate, fit  # noqa: E402
-
-from dmpc.onnx_codec import OnnxCodec  # noqa: E402
 
 _w = torch.zeros(1, requires_grad=True)
 torch.optim.Adam([_w]).step()  # torch sets TORCHINDUCTOR_CACHE_DIR on its first step: before the env fixture

@@ -101,10 +101,9 @@ def final_values(args: argparse.Namespace, codec) -> list[float]:
 
 def anchored_v1(root: Path) -> Path:
     """Returns the models folder of version 1 with only the trainer's zero anchor applied (no training)."""
+    from dmpc.onnx_codec import default_models_dir
     from training.export import export
     from training.models import anchor_zero
-
-    from dmpc.onnx_codec import default_models_dir
     from training.recover import recover
 
     model = recover(default_models_dir() / "shred")
