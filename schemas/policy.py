@@ -13,6 +13,7 @@ without the password, is nothing. What each may do, in Zenoh's terms (flows are 
 | | | | | | alive/agent/i; |
 | | | | | | watches alive/agent/* |
 | simulator | state, run, stats/simulator | input/* | - | run | alive/simulator/0; watches alive/** |
+| | <domain>/**/Twist, TwistStamped | <domain>/**/Odometry, PoseStamped | - | - | @ros2_lv/<domain>/** (ros2 plant) |
 | metrics | nothing | run, stats/* | - | - | alive/metrics/0; watches alive/agent/* |
 | codec-server | codec-version/* | codec-upload/* | - | codec/*, codec-version/* | alive/codec-server/0; watches |
 | | | | | | its own (health check) |
@@ -20,10 +21,15 @@ without the password, is nothing. What each may do, in Zenoh's terms (flows are 
 | launcher | train | stats/simulator | - | - | watches alive/** (`dmpc swarm`) |
 | monitor | nothing | - | - | - | watches alive/** (health checks) |
 | ros2-bridge | <domain>/<swarm>/**, <domain>/tf/** | state, input/*, run | run | - | @ros2_lv/<domain>/** |
+| ros2-client | <domain>/** | <domain>/** | <domain>/** | <domain>/** | @ros2_lv/<domain>/**; watches it |
 
 The ROS 2 bridge puts ROS 2 data keys (schemas/ros2.py: `<domain>/<topic>/<type>/<hash>`) of the ROS domain
 `ros_domain` only, under its swarm's namespace and /tf, and declares tokens under `@ros2_lv/<domain>/`; it also
-learns which of those keys ROS subscribers want (egress declare_subscriber), as every publisher must.
+learns which of those keys ROS subscribers want (egress declare_subscriber), as every publisher must. The simulator's
+ros2 plant (services/simulator/ros2_plant.py) drives robots whose topics are theirs, anywhere on that domain: it may
+put only the command types (geometry_msgs Twist, TwistStamped) and take only the pose types (nav_msgs Odometry,
+geometry_msgs PoseStamped), on any topic of `ros_domain`. `ros2-client` is a ROS 2 machine with rmw_zenoh (a robot's
+base, RViz, `ros2 topic echo`) on the secured router: anything on its ROS domain, none of the swarm's own keys.
 
 Every client may learn which key expressions others subscribe to (egress declare_subscriber on the
 swarm's keys): Zenoh clients only send a put that has a subscriber, so a publisher needs it. That
@@ -34,7 +40,7 @@ from __future__ import annotations
 
 from schemas import keys, ros2
 
-SERVICES = ("simulator", "metrics", "codec-server", "codec-trainer", "launcher", "monitor", "ros2-bridge")
+SERVICES = ("simulator", "metrics", "codec-server", "codec-trainer", "launcher", "monitor", "ros2-bridge", "ros2-client")
 
 
 def service_names(agents: int) -> list[str]:
@@ -80,6 +86,17 @@ def ros2_keys(swarm: str, ros_domain: int = 0) -> list[str]:
     return [f"{domain}{ros2.swarm_namespace(swarm)}/**", f"{domain}/tf/**"]
 
 
+def ros2_plant_keys(ros_domain: int = 0) -> tuple[list[str], list[str]]:
+    """Returns (the command keys the ros2 plant may put, the pose keys it may take) on one ROS domain: every topic, of
+    the plant's message types only (`<domain>/<topic...>/<DDS type name>/<type hash>`)."""
+    domain = int(ros_domain)
+
+    def any_topic(*types: type) -> list[str]:
+        return [f"{domain}/**/{ros2.dds_type_name(t.ros_type)}/*" for t in types]
+
+    return any_topic(ros2.Twist, ros2.TwistStamped), any_topic(ros2.Odometry, ros2.PoseStamped)
+
+
 def _grants(swarm: str, name: str, ros_domain: int = 0) -> list[Grant]:
     """Returns what one service may do (the bridge: on ROS domain `ros_domain`)."""
     p = keys.swarm_prefix(swarm)
@@ -92,9 +109,12 @@ def _grants(swarm: str, name: str, ros_domain: int = 0) -> list[Grant]:
                 + _query(keys.run_key(swarm), keys.codec_key(swarm), keys.codec_version_key(swarm))
                 + _token(keys.alive_key(swarm, "agent", i)) + _watch(keys.alive_key(swarm, "agent")))
     if name == "simulator":
+        commands, poses = ros2_plant_keys(ros_domain)
         return (_publish(keys.state_key(swarm), keys.run_key(swarm), keys.stats_key(swarm, "simulator"))
                 + _subscribe(keys.input_key(swarm)) + _answer(keys.run_key(swarm))
-                + _token(keys.alive_key(swarm, "simulator", 0)) + _watch(f"{p}/alive/**"))
+                + _token(keys.alive_key(swarm, "simulator", 0)) + _watch(f"{p}/alive/**")
+                + _publish(*commands) + [(["declare_subscriber"], "egress", commands)] + _subscribe(*poses)
+                + _token(f"{ros2.LIVELINESS_PREFIX}/{int(ros_domain)}/**"))
     if name == "metrics":
         return (_subscribe(keys.run_key(swarm), keys.stats_key(swarm))
                 + _token(keys.alive_key(swarm, "metrics", 0)) + _watch(keys.alive_key(swarm, "agent")))
@@ -115,6 +135,10 @@ def _grants(swarm: str, name: str, ros_domain: int = 0) -> list[Grant]:
         return (_subscribe(keys.state_key(swarm), keys.input_key(swarm), keys.run_key(swarm)) + _query(keys.run_key(swarm))
                 + _publish(*ros)
                 + [(["declare_subscriber"], "egress", ros)] + _token(f"{ros2.LIVELINESS_PREFIX}/{int(ros_domain)}/**"))
+    if name == "ros2-client":
+        domain, lv = f"{int(ros_domain)}/**", f"{ros2.LIVELINESS_PREFIX}/{int(ros_domain)}/**"
+        return (_publish(domain) + _subscribe(domain) + [(["declare_subscriber"], "egress", [domain])]
+                + _query(domain) + _answer(domain) + _token(lv) + _watch(lv))
     raise ValueError(f"unknown service {name!r}; known: agent-<i>, {', '.join(SERVICES)}")
 
 

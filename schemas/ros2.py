@@ -83,6 +83,7 @@ HUMBLE_TYPE_HASH = "TypeHashNotSupported"
 
 # --- names ------------------------------------------------------------------------------------------------------
 
+MAX_ROS_DOMAIN = 232  # ROS 2's own limit of ROS_DOMAIN_ID (rmw_zenoh takes any number; DDS-based peers need 0..232)
 TOPIC_MAX_LENGTH = 255 - 8  # rmw: RMW_TOPIC_MAX_NAME_LENGTH
 NODE_NAME_MAX_LENGTH = 255  # rmw: RMW_NODE_NAME_MAX_NAME_LENGTH
 TOKEN_MAX_LENGTH = 64  # ours: a mapped swarm name stays short enough for namespaces below it

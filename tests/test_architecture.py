@@ -72,8 +72,9 @@ def test_every_key_function_and_identity_is_on_the_page():
     for name in policy.service_names(1)[1:]:
         assert f"| `{name}` |" in part
     assert "| `agent-<i>` |" in part
-    # the only keys outside schemas/keys.py are the ROS 2 bridge's, which schemas/ros2.py makes
-    ros = [*policy.ros2_keys(architecture.SWARM), "@ros2_lv/0/**"]
+    # the only keys outside schemas/keys.py are the ROS 2 identities' (bridge, ros2 plant, ros2-client), which
+    # schemas/ros2.py makes
+    ros = [*policy.ros2_keys(architecture.SWARM), *sum(policy.ros2_plant_keys(0), []), "0/**", "@ros2_lv/0/**"]
     assert "no function of schemas/keys.py makes: " + ", ".join(f"`{e}`" for e in sorted(ros)) + "\n" in part
 
 

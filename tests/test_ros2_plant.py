@@ -350,3 +350,31 @@ def test_a_fake_robot_falling_silent_stops_the_swarms_run_with_zero_commands(tmp
     assert summary["steps"] == 9  # reads 0..8 had their poses; read 9 waited for the answer to command 8
     for robot in commands:  # the 9 steps' inputs, then only zero
         assert len(robot) >= 10 and set(robot[9:]) == {(0.0, 0.0)}
+
+
+def test_on_the_secured_bus_the_plant_and_a_ros2_client_drive_the_run_and_the_client_reaches_no_swarm_key(tmp_path):
+    """`dmpc secure init`'s policy: the simulator may put commands and take poses on its ROS domain, and a ROS 2
+    machine (identity ros2-client, rmw_zenoh as a client of the router) anything on that domain and nothing of the
+    swarm's own keys: its put on the swarm's input key never reaches the simulator's key space."""
+    from commands.secure import init
+    from schemas import keys
+
+    init("lab", 2, tmp_path / "secrets", ["tls/localhost:7447"], days=1)
+    opts = SwarmOptions(agents=2, duration_s=5.0, plant="ros2", mode="sync", out=tmp_path / "run", metrics=False,
+                        secure=tmp_path / "secrets")
+    initial = make_scenario(opts.family, 2, opts.seed).initial
+    with Swarm(opts) as swarm, zenoh.open(swarm.client_config("ros2-client")) as session, \
+            zenoh.open(swarm.client_config("ros2-bridge")) as bridge:
+        heard: list[bytes] = []  # the bridge may subscribe to the swarm's inputs: what the client puts there, it hears
+        bridge.declare_subscriber(keys.input_key("lab"), lambda s: heard.append(s.payload.to_bytes()))
+        robots = FakeRobots(session, initial, [(0.0, 0.0, 0.0)])
+        try:
+            session.put(keys.input_key("lab", 0), b"from a ROS machine")  # denied by the router (ingress)
+            summary = swarm.wait(timeout_s=120)
+            assert robots.wait_for(lambda c: all(x and x[-1] == (0.0, 0.0) for x in c), 10)
+            commands = [list(x) for x in robots.commands]
+        finally:
+            robots.close()
+    assert summary["reason"] == "finished" and summary["steps"] == 20
+    assert all(len(c) > 20 for c in commands)  # every step's input reached both robots, then zero
+    assert b"from a ROS machine" not in heard and heard  # the agents' inputs came; the client's put did not

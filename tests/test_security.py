@@ -217,3 +217,22 @@ def test_a_secured_sync_swarm_gives_the_unsecured_trajectory(tmp_path):
         assert abs(runs["plain"][column] - runs["secured"][column]).max() <= 1e-9, column
     router_log = (tmp_path / "secured" / "logs" / "router.log").read_text()
     assert "router listening on tls/127.0.0.1" in router_log
+
+
+def test_secure_init_grants_the_ros2_identities_the_ros_domain_it_is_given_and_no_other(tmp_path):
+    from schemas.policy import access_control
+
+    init("lab", 2, tmp_path / "d7", ["tls/localhost:7447"], days=1, ros_domain=7)
+    assert json.loads((tmp_path / "d7" / "swarm.json").read_text())["ros_domain"] == 7
+    policy = access_control("lab", 2, ros_domain=7)
+    by_subject = {p["subjects"][0]: set(p["rules"]) for p in policy["policies"]}
+    exprs = {name: {e for r in policy["rules"] if r["id"] in ids for e in r["key_exprs"]} for name, ids in by_subject.items()}
+    for name in ("simulator", "ros2-bridge", "ros2-client"):
+        ros = {e for e in exprs[name] if not e.startswith("dmpc/")}
+        assert ros and all(e.startswith(("7/", "@ros2_lv/7/")) for e in ros), (name, ros)
+    client_ingress = {e for r in policy["rules"] if r["id"] in by_subject["ros2-client"] and r["flows"] == ["ingress"]
+                      for e in r["key_exprs"]}
+    assert client_ingress and not any(e.startswith("dmpc/") for e in client_ingress)  # none of the swarm's keys
+    assert all(not e.startswith(("0/", "@ros2_lv/0/")) for e in set().union(*exprs.values()))
+    with pytest.raises(ValueError, match="--ros-domain"):
+        init("lab", 2, tmp_path / "d999", ["tls/localhost:7447"], days=1, ros_domain=999)

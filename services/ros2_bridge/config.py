@@ -9,10 +9,8 @@ from typing import Literal
 
 from pydantic import Field
 
+from schemas.ros2 import MAX_ROS_DOMAIN
 from services.common.settings import ConnectionSettings
-
-# ROS 2's own limit of ROS_DOMAIN_ID (rmw_zenoh takes any number; DDS-based peers need 0..232)
-MAX_ROS_DOMAIN = 232
 
 
 class Ros2BridgeConfig(ConnectionSettings):

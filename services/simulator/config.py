@@ -18,7 +18,6 @@ from pydantic_settings import NoDecode
 from schemas import ros2
 from services.common.settings import ConnectionSettings
 
-MAX_ROS_DOMAIN = 232  # as the bridge's: ROS 2's own limit of ROS_DOMAIN_ID
 Offset = tuple[float, float, float]
 
 
@@ -45,7 +44,7 @@ class SimulatorConfig(ConnectionSettings):
     # the ros2 plant
     ros_distro: Literal["humble", "jazzy", "kilted", "rolling"] = Field(
         "jazzy", description="ros2 plant: ROS 2 distribution of the robots (decides the type hash of keys and tokens)")
-    ros_domain: int = Field(0, ge=0, le=MAX_ROS_DOMAIN, description="ros2 plant: ROS_DOMAIN_ID of the robots")
+    ros_domain: int = Field(0, ge=0, le=ros2.MAX_ROS_DOMAIN, description="ros2 plant: ROS_DOMAIN_ID of the robots")
     ros_pose_source: Literal["odometry", "pose_stamped"] = Field(
         "odometry", description="ros2 plant: poses from nav_msgs/Odometry (the robot) or geometry_msgs/PoseStamped "
                                 "(motion capture)")
