@@ -378,3 +378,15 @@ def test_on_the_secured_bus_the_plant_and_a_ros2_client_drive_the_run_and_the_cl
     assert summary["reason"] == "finished" and summary["steps"] == 20
     assert all(len(c) > 20 for c in commands)  # every step's input reached both robots, then zero
     assert b"from a ROS machine" not in heard and heard  # the agents' inputs came; the client's put did not
+
+
+def test_the_pose_the_agents_plan_from_in_realtime_is_where_the_last_command_takes_the_robot_in_a_step():
+    from services.simulator.ros2_plant import predicted
+
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, math.pi / 2]])
+    driving = np.array([[1.0, 0.0], [0.5, 0.4]])
+    ahead = predicted(poses, driving)
+    plant = KinematicPlant(poses)
+    np.testing.assert_array_equal(ahead, plant.step(driving))  # the integrator's own step over dt
+    assert ahead[0] == pytest.approx([0.25, 0.0, 0.0])
+    np.testing.assert_array_equal(predicted(poses, np.zeros((2, 2))), poses)  # standing still: as read

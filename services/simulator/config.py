@@ -61,6 +61,8 @@ class SimulatorConfig(ConnectionSettings):
     ros_max_pose_age_s: float = Field(0.5, gt=0, le=60, description="ros2 plant: a robot whose pose is this old gets "
                                       "zero commands and the run stops (sync: no answer this long after a command)")
     ros_first_pose_timeout_s: float = Field(10.0, gt=0, description="ros2 plant: longest wait for a robot's first pose")
+    ros_predict: bool = Field(True, description="ros2 plant, realtime: the agents get each pose advanced over dt by the "
+                              "command the robot is driving, i.e. where it is when this step's inputs reach it")
 
     @field_validator("ros_world_offset", mode="before")
     @classmethod

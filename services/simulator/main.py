@@ -35,7 +35,7 @@ from schemas.messages import Input, RunControl, ScenarioModel, State, StepRecord
 from services.common.node import MAX_QUEUED, Event, Node, Presence, Received
 from services.common.settings import log_dropped, run_cli, service_session
 from services.simulator.config import SimulatorConfig
-from services.simulator.ros2_plant import PoseStale, Ros2Plant
+from services.simulator.ros2_plant import PoseStale, Ros2Plant, predicted
 
 RESEND_S = 2.0
 SETTLE_S = 0.3  # between the run message and the first state, so every agent has set up the run
@@ -159,7 +159,10 @@ class SimulatorNode(Node):
             except PoseStale as err:  # the ros2 plant has sent every robot zero
                 reason = str(err)
                 break
-            state = State(run_id=run_id, t=t, time_s=t * DT_S, poses=poses, sent_s=time.time())
+            planned_from = poses  # realtime on robots: where they are when this step's inputs reach them
+            if self.ros2 and cfg.timing == "realtime" and cfg.ros_predict:
+                planned_from = predicted(poses, last_inputs)
+            state = State(run_id=run_id, t=t, time_s=t * DT_S, poses=planned_from, sent_s=time.time())
             self.state_pub.put(wire.encode(state))
             if cfg.timing == "sync":
                 got = self._collect_sync(t, state)

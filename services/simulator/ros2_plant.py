@@ -21,6 +21,11 @@ When a pose is fresh, and when stale (`PoseBook`, pure: the caller gives the tim
 A stale robot gets zero commands, and so does every other one (the formation stops together); the read raises
 PoseStale, and the simulator ends the run with its message as the reason. Every run ends with zero commands.
 
+In realtime a step's inputs leave at its end, a dt after the poses the agents planned from were read; meanwhile the
+robots drive the previous step's commands. With ros_predict (the default) the simulator gives the agents each pose
+advanced over dt by that command (`predicted`): where the robot will be when the new inputs reach it. The records
+keep the poses as read.
+
 Headings are unwrapped: each one is the angle nearest to the robot's previous heading (the first: nearest to the
 scenario's initial heading), so they run on as the kinematic plant's do; the cost does not wrap angles.
 
@@ -40,6 +45,7 @@ import numpy as np
 import zenoh
 from prometheus_client import Counter, Gauge
 
+from dmpc.formation import DT_S, unicycle_step
 from schemas import ros2
 from schemas.ros2 import Header, Odometry, PoseStamped, RosDistro, Twist, TwistStamped
 from services.common.node import MAX_QUEUED, Node
@@ -160,6 +166,12 @@ class PoseBook:
         missing = [i for i, new in enumerate(self.since_read) if not new]
         self.since_read = [False] * len(self.poses)
         return missing
+
+
+def predicted(poses: np.ndarray, driving: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
+    """Returns the poses (N, 3) after dt_s of the commands (N, 2) the robots drive now: in realtime the inputs of a step
+    leave at its end, so the robots drive the last step's commands meanwhile and this step's from there on."""
+    return unicycle_step(np.asarray(poses, dtype=float), driving[:, 0], driving[:, 1], dt_s)
 
 
 def stale_reason(robots: list[int], book: PoseBook) -> str:
