@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     """`python -m tools.fake_robot ...`: runs fake robots until SIGTERM or Ctrl-C; returns the exit code."""
     from dmpc.scenarios import make_scenario
 
-    p = argparse.ArgumentParser(prog="python -m tools.fake_robot", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m tools.fake_robot", description=__doc__.splitlines()[0], allow_abbrev=False)
     p.add_argument("--robots", type=int, default=2, help="number of robots (the swarm's --agents)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed: the robots start at its initial poses")
     p.add_argument("--family", default="random", choices=["random", "parking"], help="scenario family")
