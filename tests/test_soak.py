@@ -341,3 +341,47 @@ def test_a_faults_own_alert_counts_when_it_fires_after_the_fault_and_resolves_la
     # another instance's restart before the fault is not this fault's alert
     assert alert_outcome(["DmpcServiceRestarted:127.0.0.1:9102"], 25.0, 27.0, seen)["DmpcServiceRestarted:127.0.0.1:9102"] \
         == {"fired_s": None, "resolved_s": None}
+
+
+# Issue 28, found by the soak (link_down): the router kept the session of the agent whose link was down until the link
+# came back, so its liveliness token stayed and DmpcAgentDown never fired (lost and alive at the same step after 23 s
+# of silence). Fixed: the metrics service counts each agent's steps in a row without its input
+# (dmpc_swarm_agent_missing_steps), and DmpcAgentSilent fires on 20.
+def test_an_agent_whose_inputs_stop_coming_is_counted_step_by_step(tmp_path):
+    import logging
+
+    import numpy as np
+    import zenoh
+    from prometheus_client import REGISTRY
+
+    from schemas.messages import RunControl, ScenarioModel, StepRecord
+    from services.metrics.config import MetricsConfig
+    from services.metrics.main import MetricsNode
+
+    poses = np.array([[0.0, 1.0, 0.5], [1.5, -2.0, 3.0]])
+    scenario = ScenarioModel(initial=poses, goal=[1.0, 2.0, 0.1], formation=[[-0.5, 0.0], [0.5, 0.0]])
+    start = RunControl(run_id="silent", command="start", mode="realtime", scenario=scenario, horizon=20, iterations=3,
+                       steps=40, codec="none", dt_s=0.25, started_s=0.0)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    config = MetricsConfig(swarm="soak-silent", out=tmp_path, runs=0, no_multicast_scouting=True, metrics_port=0)
+
+    def missing_steps(agent: int) -> float:
+        return REGISTRY.get_sample_value("dmpc_swarm_agent_missing_steps", {
+            "swarm": "soak-silent", "codec": "none", "codec_version": "1", "agent": str(agent)})
+
+    with zenoh.open(conf) as session:
+        node = MetricsNode(config, session, logging.getLogger("test"))
+        node.receive(start)
+        for t in range(30):  # agent 1 silent from step 5 on; agent 0 misses step 7 only
+            missing = [i for i in (0, 1) if (i == 1 and t >= 5) or (i == 0 and t == 7)]
+            node.receive(StepRecord(run_id="silent", t=t, time_s=0.25 * t, poses=np.zeros((2, 3)),
+                                    inputs=np.zeros((2, 2)), values=[1.0, 1.0], missing=missing, sent_s=0.0))
+            if t == 7:
+                assert missing_steps(0) == 1
+        assert missing_steps(1) == 25 and missing_steps(0) == 0
+        node.receive(StepRecord(run_id="silent", t=30, time_s=7.5, poses=np.zeros((2, 3)), inputs=np.zeros((2, 2)),
+                                values=[1.0, 1.0], missing=[], sent_s=0.0))
+        assert missing_steps(1) == 0  # its input came again
+        node.close_all()

@@ -72,7 +72,7 @@ KILLS = {"router_kill": "router", "agent_kill": f"agent-{KILLED_AGENT}", "simula
 # The alerts that must fire for each kind of fault (deploy/prometheus/alerts.yml): a restart seen by Prometheus, the
 # records lost while the bus was down, the unfinished run, the full disk, the garbage, the version not served.
 EXPECTED_ALERTS = {"router_kill": ("DmpcStepsLost",), "agent_kill": ("DmpcServiceRestarted",),
-                   "link_down": ("DmpcInfoReceivedLow",), "simulator_restart": ("DmpcRunUnfinished",),
+                   "link_down": ("DmpcInfoReceivedLow", f"DmpcAgentSilent:{NETNS_AGENT}"), "simulator_restart": ("DmpcRunUnfinished",),
                    "disk_full": ("DmpcRecordWriteFailing",), "garbage": ("DmpcInvalidMessages",),
                    "codec_server_down": ("DmpcCodecVersionUnconfirmed", "DmpcServiceRestarted")}
 TRAIN_SECONDS = 15.0  # the live trainer's time box in the soak (codec_server_down asks it to train)

@@ -199,3 +199,24 @@ tests:
       - alertname: DmpcCodecVersionUnconfirmed
         eval_time: 2m
         exp_alerts: []
+  # An agent silent on the bus (its inputs missing step after step) while its token stays: DmpcAgentSilent.
+  - interval: 5s
+    input_series:
+      - series: 'dmpc_swarm_agent_missing_steps{swarm="lab", codec="shred", codec_version="1", agent="3"}'
+        values: '0 0 8 28 48 68 88 0 0 0 0'
+      - series: 'dmpc_swarm_agent_missing_steps{swarm="lab", codec="shred", codec_version="1", agent="1"}'
+        values: '0 1 0 2 0 1 0 0 0 0 0'
+    alert_rule_test:
+      - alertname: DmpcAgentSilent
+        eval_time: 15s
+        exp_alerts: []
+      - alertname: DmpcAgentSilent
+        eval_time: 25s
+        exp_alerts:
+          - exp_labels: {severity: critical, swarm: lab, codec: shred, codec_version: "1", agent: "3"}
+            exp_annotations:
+              summary: "agent 3 of swarm lab has sent no input for 20 steps or more"
+              description: "The swarm drives it with its last input meanwhile. A link down, or an agent that hangs."
+      - alertname: DmpcAgentSilent
+        eval_time: 45s
+        exp_alerts: []

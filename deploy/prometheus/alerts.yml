@@ -101,3 +101,15 @@ groups:
           severity: warning
         annotations:
           summary: "{{ $labels.codec }}@{{ $value }} of swarm {{ $labels.swarm }} is published but not served"
+
+      # An agent whose inputs stopped coming while its liveliness token may still be there: the router keeps the
+      # session of a robot whose link went down until the link is back (seen in the soak, docs/RELIABILITY.md), so
+      # DmpcAgentDown does not fire for it; its silence does. 20 steps are 5 s at dt = 0.25 s.
+      - alert: DmpcAgentSilent
+        expr: dmpc_swarm_agent_missing_steps >= 20
+        for: 5s
+        labels:
+          severity: critical
+        annotations:
+          summary: "agent {{ $labels.agent }} of swarm {{ $labels.swarm }} has sent no input for 20 steps or more"
+          description: "The swarm drives it with its last input meanwhile. A link down, or an agent that hangs."

@@ -46,7 +46,10 @@ SWARM_STEPS_LOST = Counter("dmpc_swarm_steps_lost_total", "Steps the simulator m
                            "link down), written as `lost` lines", IDS)
 SWARM_RECORD_WRITE_ERRORS = Counter("dmpc_swarm_record_write_errors_total", "Writes of the run record that failed "
                                     "(full disk): the lines wait in memory", IDS)
-GAUGES = (SWARM_INFO_RECEIVED, SWARM_VALUE_FUNCTION, SWARM_TIME_STEP, SWARM_AGENTS_ALIVE, SWARM_AGENT_UP)
+SWARM_AGENT_MISSING_STEPS = Gauge("dmpc_swarm_agent_missing_steps", "Steps in a row, up to the last one, whose input "
+                                  "from the agent did not come (0: it came)", [*IDS, "agent"])
+GAUGES = (SWARM_INFO_RECEIVED, SWARM_VALUE_FUNCTION, SWARM_TIME_STEP, SWARM_AGENTS_ALIVE, SWARM_AGENT_UP,
+          SWARM_AGENT_MISSING_STEPS)
 
 
 class MetricsNode(Node):
@@ -71,6 +74,7 @@ class MetricsNode(Node):
         self.folders_used: set[Path] = set()  # run folders this process has recorded into
         self.counted: dict[int, tuple[int, int]] = {}  # id(open record) -> (lost steps, failed writes) counted so far
         self.unwritten: list[AppendFile] = []  # files of finished runs whose last bytes wait for space (a full disk)
+        self.missing_run: dict[int, int] = {}  # agent -> steps in a row of the current run without its input
         self.retry_at = 0.0
         SWARM_AGENTS_ALIVE.labels(*self.ids).set(0)
         SWARM_STEPS_LOST.labels(*self.ids)  # at 0 from the start, so that increase() sees the first ones
@@ -149,6 +153,7 @@ class MetricsNode(Node):
             self._agents_up()
             folder = self._fresh_folder(self.config.out if self.config.flat else self.config.out / msg.run_id)
             self.record, self.last_t, self.run_over = RunRecord(folder, msg), -1, False
+            self.missing_run = {}
             self.log.info("recording run %s into %s", msg.run_id, folder)
         elif msg.command == "stop" and rec and rec.start.run_id == msg.run_id and not self._misfit(rec, msg):
             self.run_over = True
@@ -174,6 +179,10 @@ class MetricsNode(Node):
                 return
             rec.step(step)
             self._count(rec)
+            if step.t > self.last_t:  # an agent silent on the bus while its liveliness token stays (a link down)
+                for i in range(rec.agents):
+                    self.missing_run[i] = self.missing_run.get(i, 0) + 1 if i in step.missing else 0
+                    SWARM_AGENT_MISSING_STEPS.labels(*self.ids, str(i)).set(self.missing_run[i])
             self.last_t = step.t
             SWARM_TIME_STEP.labels(*self.ids).set(step.t)
             SWARM_VALUE_FUNCTION.labels(*self.ids).set(rec.value_of(step))
