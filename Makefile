@@ -10,11 +10,12 @@ export PYTHONDONTWRITEBYTECODE := 1
 
 setup: $(STAMP)
 
-# torch (extra `train`) is pinned to the CPU build on disk; it is needed by the trainer tests only.
+# torch (extra `train`) is pinned to the CPU build on disk; it is needed by the trainer tests only. Dask distributed
+# (extra `cluster`) is what tests/test_cluster.py and `dmpc reproduce --cluster` run on.
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev,plots,train]'
+	$(PY) -m pip install -q -e '.[dev,plots,train,cluster]'
 	touch $@
 
 # A real Prometheus server for the integration test (Debian package; promtool checks deploy/).

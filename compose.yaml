@@ -175,6 +175,69 @@ services:
       codec-server:
         condition: service_healthy
 
+  # The profile `cluster` (issue 31, docs/CLUSTER.md): a Dask scheduler and two workers, one process of one thread
+  # each, for `dmpc reproduce ... --cluster tcp://localhost:8786` from the host (the client writes the records). The
+  # image is the trainer's (gcc, so every formation size runs compiled kernels) with the extra `cluster` and tools/,
+  # which the runtime image leaves out. They hold no credentials and never join the swarm's bus. A Dask scheduler
+  # runs whatever its clients send, so its ports are published on loopback only; docs/CLUSTER.md says how to reach
+  # it from other machines.
+  cluster-scheduler:
+    image: ${DMPC_CLUSTER_IMAGE:-dmpc-cluster:local}
+    build:
+      context: .
+      additional_contexts:
+        tools: ./tools
+      dockerfile_inline: |
+        FROM ${DMPC_TRAINER_IMAGE:-dmpc-trainer:local}
+        USER 0:0
+        RUN python -m pip install -q --only-binary=:all: -c /tmp/requirements-runtime.txt dask==2026.11.0 distributed==2026.11.0
+        COPY --from=tools --chown=10001:10001 . /app/tools
+        USER 10001:10001
+    profiles: [cluster]
+    restart: unless-stopped
+    logging: *logging
+    init: true
+    environment: &cluster-env
+      PYTHONPATH: /app  # tools/ came after the image's editable install
+      # Dask's own diagnostics slowed, as `--cluster local:N` has them (tools/reproduce/cluster.py QUIET)
+      DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL: 1s
+      DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL: 5s
+      DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED: "False"
+    command: ["dask", "scheduler", "--port", "8786", "--dashboard-address", ":8787"]
+    ports:
+      - "127.0.0.1:8786:8786"  # clients
+      - "127.0.0.1:8787:8787"  # /info/main/workers.html, /metrics (Prometheus), /health
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8787/health', timeout=2)"]
+      interval: 5s
+      timeout: 3s
+      retries: 5
+      start_period: 20s
+  cluster-worker-0: &cluster-worker
+    image: ${DMPC_CLUSTER_IMAGE:-dmpc-cluster:local}
+    profiles: [cluster]
+    restart: unless-stopped
+    logging: *logging
+    init: true
+    environment: *cluster-env
+    # No nanny (its MALLOC_TRIM_THRESHOLD_ costs our batches 12 % CPU): compose restarts a worker that dies, and the
+    # scheduler gives a lost worker's tasks to the others.
+    command: ["dask", "worker", "tcp://cluster-scheduler:8786", "--no-nanny", "--nthreads", "1",
+              "--name", "cluster-worker-0", "--dashboard-address", ":8789"]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8789/health', timeout=2)"]
+      interval: 5s
+      timeout: 3s
+      retries: 5
+      start_period: 30s
+    depends_on:
+      cluster-scheduler:
+        condition: service_healthy
+  cluster-worker-1:
+    <<: *cluster-worker
+    command: ["dask", "worker", "tcp://cluster-scheduler:8786", "--no-nanny", "--nthreads", "1",
+              "--name", "cluster-worker-1", "--dashboard-address", ":8789"]
+
   metrics:
     <<: *dmpc
     command: ["dmpc", "metrics", "--out", "/var/lib/dmpc/runs"]

@@ -44,7 +44,7 @@ DASHBOARD = GRAFANA / "dashboards" / "dmpc.json"
 DOCKERFILE = ROOT / "Dockerfile"
 
 # Values for the variables compose.yaml requires, as a user's .env would set them.
-COMPOSE_ENV = {"DMPC_SWARM": "lab", "GRAFANA_ADMIN_PASSWORD": "test-only", "COMPOSE_PROFILES": "local,trainer,ros2"}
+COMPOSE_ENV = {"DMPC_SWARM": "lab", "GRAFANA_ADMIN_PASSWORD": "test-only", "COMPOSE_PROFILES": "local,trainer,ros2,cluster"}
 REQUIRED_VARS = {COMPOSE: {"DMPC_SWARM", "GRAFANA_ADMIN_PASSWORD"},
                  PI_COMPOSE: {"DMPC_AGENT_ID", "DMPC_AGENTS", "DMPC_SWARM", "DMPC_ROUTER"}}
 ENV_EXAMPLES = {COMPOSE: ROOT / ".env.example", PI_COMPOSE: ROOT / "deploy" / "pi" / "agent.env.example"}

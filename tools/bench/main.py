@@ -4,8 +4,9 @@
     python -m tools.bench.main --quick    # fewer repetitions, prints only
 
 Sections: one agent iteration (own step plus convex step) per N and H, closed-loop steps per
-second, the operations per agent iteration and their floor (tools/bench/count.py), and the
-sections of the codec and swarm benchmarks when their scripts are there.
+second, the operations per agent iteration and their floor (tools/bench/count.py), the
+sections of the codec and swarm benchmarks when their scripts are there, and the batched and
+cluster engines of `dmpc reproduce` (tools/reproduce/bench.py, tools/bench/cluster.py).
 Timings are medians over many calls; the machine is shared, so compare within one run.
 """
 
@@ -127,8 +128,9 @@ def script_sections(quick: bool) -> list[str]:
     return rows
 
 
-def plugin_sections(quick: bool, modules: tuple[str, ...] = ("tools.reproduce.bench",)) -> list[str]:
-    """Returns the rows of benchmark modules with `markdown(quick) -> list[str]` (the batched engine)."""
+def plugin_sections(quick: bool, modules: tuple[str, ...] = ("tools.reproduce.bench", "tools.bench.cluster")) -> list[str]:
+    """Returns the rows of benchmark modules with `markdown(quick) -> list[str]` (the batched engine, the cluster
+    engine's overhead)."""
     rows: list[str] = []
     for module in modules:
         try:

@@ -8,7 +8,9 @@ nothing: it puts the paper-faithful and scale-equivariant codecs side by side in
 the records). Runs that share everything but the scenario seed go through the batched engine together
 (dmpc.batch, up to BATCH_SCENARIOS at a time; each run equals its `dmpc simulate` run). Every finished batch's runs are appended to
 results/<NAME>/runs.jsonl at once, so a rerun continues where the last one stopped (a crash
-loses only the batches in flight). Tables are written as CSV and Markdown, figures as PNG.
+loses only the batches in flight). `--cluster local:N` or `--cluster ADDRESS` runs the batches as tasks of a Dask
+cluster instead of the local process pool, with the same records and resuming (tools/reproduce/cluster.py,
+docs/CLUSTER.md). Tables are written as CSV and Markdown, figures as PNG.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import math
 import multiprocessing as mp
 import sys
 import time
+from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,6 +32,7 @@ from dmpc.onnx_codec import SCALED_SUFFIX
 from services.common.environment import configure_core
 from services.common.errors import UsageError
 from services.common.runs import Progress
+from tools.reproduce import cluster as cluster_engine
 from tools.reproduce.figures import cdf_figure, channel_figure, value_figure
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -238,30 +243,30 @@ def parse_records(text: str) -> list[dict]:
     return records
 
 
-def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]:
-    """Returns the records of all jobs, running only those not in `log` yet (resumable)."""
+def run_jobs(jobs: list[Job], log: Path, workers: int, label: str, cluster: str | None = None,
+             on_batch: Callable[[list[dict]], None] | None = None) -> list[dict]:
+    """Returns the records of all jobs, running only those not in `log` yet (resumable): in `workers` processes, or
+    as tasks on the Dask cluster that `cluster` names (local:N or a scheduler's address: tools.reproduce.cluster).
+    on_batch, if given, is called with each batch's records once they are on disk."""
     log.parent.mkdir(parents=True, exist_ok=True)
     text = log.read_text(errors="replace") if log.exists() else ""
     done = {Job.from_record(rec).key: rec for rec in parse_records(text)}
     todo = [j for j in jobs if j.key not in done]
-    progress = Progress(label, enabled=sys.stderr.isatty(), log_every_s=60.0)  # a bar, or a line a minute in a log
     started = time.time()
-    parts = batches(todo, min(BATCH_SCENARIOS, max(1, math.ceil(len(todo) / max(workers, 1)))))
-    total_cost, done_cost = sum(map(_cost, parts)) or 1.0, 0.0
     finished = 0
-    with open(log, "a") as f:
+    with open(log, "a") as f, ExitStack() as engine:
         if text and not text.endswith("\n"):  # a line cut by a crash: end it, so the next record starts a line
             f.write("\n")
-        pool = None
         try:  # a kill from the first line on still writes the session line (finally)
-            print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go "
-                  f"({workers} workers)", file=sys.stderr)
-            if workers > 1 and len(parts) > 1:
-                pool = mp.get_context("spawn").Pool(min(workers, len(parts)), initializer=configure_core)
-                results = pool.imap_unordered(run_batch, parts)
-            else:
-                results = map(run_batch, parts)
-            for recs in results:
+            run, workers, where = _engine(engine, workers, cluster if todo else None)
+            parts = batches(todo, min(BATCH_SCENARIOS, max(1, math.ceil(len(todo) / max(workers, 1)))))
+            total_cost, done_cost = sum(map(_cost, parts)) or 1.0, 0.0
+            print(f"{label}: {len(jobs)} runs, {len(jobs) - len(todo)} already done, {len(todo)} to go ({where})",
+                  file=sys.stderr)
+            # a bar, or a line a minute in a log
+            progress = Progress(label if cluster is None else f"{label} [cluster, {workers} workers]",
+                                enabled=sys.stderr.isatty(), log_every_s=60.0)
+            for recs in run(parts):
                 batch = [Job.from_record(rec) for rec in recs]
                 for job, rec in zip(batch, recs, strict=True):
                     f.write(json.dumps(rec) + "\n")
@@ -270,16 +275,39 @@ def run_jobs(jobs: list[Job], log: Path, workers: int, label: str) -> list[dict]
                 finished += len(recs)
                 done_cost += _cost(batch)
                 progress(finished - 1, len(todo), work=done_cost / total_cost)  # the ETA weighs runs by their cost
+                if on_batch is not None:
+                    on_batch(recs)
         finally:
-            if pool is not None:
-                pool.terminate()
+            engine.close()  # the pool or the cluster's tasks stop before the session line is written
             if todo:  # how long this invocation took: a resumed experiment's wall time is the sum of its lines
                 with open(log.with_name("sessions.jsonl"), "a") as s:
                     s.write(json.dumps({"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
                                         "elapsed_s": round(time.time() - started, 3), "runs": finished,
-                                        "runs_total": len(jobs), "workers": workers}) + "\n")
+                                        "runs_total": len(jobs), "workers": workers,
+                                        **({"cluster": cluster} if cluster else {})}) + "\n")
     return [done[j.key] for j in jobs]
 
+
+def _engine(stack: ExitStack, workers: int, spec: str | None) -> tuple[Callable, int, str]:
+    """Returns (parts -> records of each part as it finishes, worker slots, where they run); what it starts is
+    stopped when `stack` closes."""
+    if spec is not None:
+        client = stack.enter_context(cluster_engine.connect(spec))
+
+        def on_cluster(parts: list[list[Job]]):
+            results = cluster_engine.results(client, run_batch, parts)
+            stack.callback(results.close)  # its tasks cancelled before the client closes
+            return results
+
+        return on_cluster, cluster_engine.slots(client), cluster_engine.describe(spec, client)
+
+    def run(parts: list[list[Job]]):
+        if workers > 1 and len(parts) > 1:
+            pool = stack.enter_context(mp.get_context("spawn").Pool(min(workers, len(parts)), initializer=configure_core))
+            return pool.imap_unordered(run_batch, parts)  # the pool's exit terminates it
+        return map(run_batch, parts)
+
+    return run, workers, f"{workers} workers"
 
 
 def session_workers(folder: Path, default: int = 2) -> int:
@@ -433,6 +461,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
     ap.add_argument("--agents", type=int, nargs="+", default=None, help="only these formation sizes N")
     ap.add_argument("--workers", type=int, default=max(mp.cpu_count(), 1), help="processes (default: every core)")
+    ap.add_argument("--cluster", default=None, metavar="local:N|ADDRESS",
+                    help="run the batches as tasks on a Dask cluster instead: local:N starts one of N worker processes, "
+                         "an address (tcp://HOST:8786) uses that scheduler's (the extra `cluster`; docs/CLUSTER.md)")
     ap.add_argument("--out", default=str(ROOT / "results"), help="folder of the records, tables and figures")
     ap.add_argument("--docs", default=str(ROOT / "docs" / "RESULTS.md"), help="where `all` writes its report")
     return ap
@@ -447,11 +478,13 @@ def run(args: argparse.Namespace) -> dict[str, tuple[list[dict], str]]:
         raise UsageError(f"dmpc reproduce: unknown experiment {args.name!r}; choose from {', '.join(EXPERIMENTS)} or all")
     if args.scenarios is not None and args.scenarios < 1:
         raise UsageError("dmpc reproduce: --scenarios must be at least 1")
+    if args.cluster is not None:
+        cluster_engine.parse(args.cluster)  # a bad spec fails before any work
     sections: dict[str, tuple[list[dict], str]] = {}
     for name in names:
         out = Path(args.out) / name
         jobs = [j for j in jobs_for(name, args.scenarios, args.codecs) if not args.agents or j.agents in args.agents]
-        records = run_jobs(jobs, out / "runs.jsonl", args.workers, name)
+        records = run_jobs(jobs, out / "runs.jsonl", args.workers, name, args.cluster)
         sections[name] = (records, report(name, records, out))
         print(f"{name}: tables and figure in {out}/", file=sys.stderr)
     return sections
