@@ -385,3 +385,13 @@ def test_an_agent_whose_inputs_stop_coming_is_counted_step_by_step(tmp_path):
                                 values=[1.0, 1.0], missing=[], sent_s=0.0))
         assert missing_steps(1) == 0  # its input came again
         node.close_all()
+
+
+def test_a_record_is_complete_when_every_step_is_a_step_or_a_lost_line_with_a_cause():
+    steps = [{"t": t, "missing": []} for t in range(10) if t not in (4, 5)]
+    lost = [{"t": 4, "cause": "not received"}, {"t": 5, "cause": "not received"}]
+    summary = {"steps": 8, "steps_lost": 2, "reason": "finished"}
+    assert record_complete({"steps": steps, "lost": lost, "summary": summary})
+    assert not record_complete({"steps": steps, "lost": lost[:1], "summary": {**summary, "steps_lost": 1}})  # t=5 gone
+    assert not record_complete({"steps": steps, "lost": [{"t": 4}, {"t": 5}], "summary": summary})  # no cause
+    assert not record_complete({"steps": steps, "lost": lost, "summary": None})

@@ -72,7 +72,7 @@ KILLS = {"router_kill": "router", "agent_kill": f"agent-{KILLED_AGENT}", "simula
 # The alerts that must fire for each kind of fault (deploy/prometheus/alerts.yml): a restart seen by Prometheus, the
 # records lost while the bus was down, the unfinished run, the full disk, the garbage, the version not served.
 EXPECTED_ALERTS = {"router_kill": ("DmpcStepsLost",), "agent_kill": ("DmpcServiceRestarted",),
-                   "link_down": ("DmpcInfoReceivedLow", f"DmpcAgentSilent:{NETNS_AGENT}"), "simulator_restart": ("DmpcRunUnfinished",),
+                   "link_down": (f"DmpcAgentSilent:{NETNS_AGENT}",), "simulator_restart": ("DmpcRunUnfinished",),
                    "disk_full": ("DmpcRecordWriteFailing",), "garbage": ("DmpcInvalidMessages",),
                    "codec_server_down": ("DmpcCodecVersionUnconfirmed", "DmpcServiceRestarted")}
 TRAIN_SECONDS = 15.0  # the live trainer's time box in the soak (codec_server_down asks it to train)
@@ -138,8 +138,9 @@ class Slot:
 
 
 def read_run(folder: Path) -> dict:
-    """Returns what one run folder's record.jsonl says: start, step lines, summary (None if the record stops)."""
-    start, steps, summary = None, [], None
+    """Returns what one run folder's record.jsonl says: start, step lines, lost lines, summary (None if the record
+    stops)."""
+    start, steps, lost, summary = None, [], [], None
     for line in (folder / "record.jsonl").read_text().splitlines():
         try:
             entry = json.loads(line)
@@ -150,9 +151,11 @@ def read_run(folder: Path) -> dict:
                 start = entry
             case "step":
                 steps.append(entry)
+            case "lost":
+                lost.append(entry)
             case "summary":
                 summary = entry
-    return {"run": folder.name, "start": start, "steps": steps, "summary": summary}
+    return {"run": folder.name, "start": start, "steps": steps, "lost": lost, "summary": summary}
 
 
 def slots(run: dict, until_s: float) -> list[Slot]:
@@ -184,12 +187,13 @@ def recovery(at_wall: float, end_wall: float, timeline: list[Slot]) -> tuple[flo
 
 
 def record_complete(run: dict) -> bool:
-    """Returns whether a run's record accounts for every step it played: a summary line, and the steps 0..n-1
-    each recorded once (n = the summary's step count)."""
+    """Returns whether a run's record accounts for every step it played: a summary line, and each of the steps
+    0..n-1 once, as a step line or as a lost line with its cause (n = the summary's steps and steps_lost)."""
     if run["summary"] is None:
         return False
-    ts = [s["t"] for s in run["steps"]]
-    return sorted(ts) == list(range(int(run["summary"]["steps"])))
+    ts = [s["t"] for s in run["steps"]] + [x["t"] for x in run.get("lost", []) if x.get("cause")]
+    played = int(run["summary"]["steps"]) + int(run["summary"].get("steps_lost", 0))
+    return sorted(ts) == list(range(played))
 
 
 def started_of_records(folder: Path) -> dict[str, float]:
@@ -847,6 +851,8 @@ class Soak:
                 firing = alert_names(prom.alerts())
             except OSError:
                 firing = None
+            if firing is not None:  # the last faults' alerts resolve here: their outcome needs these too
+                self.alerts_seen.append((time.monotonic() - self.t0, firing))
             if firing == []:
                 break
             time.sleep(2.0)

@@ -77,8 +77,7 @@ class MetricsNode(Node):
         self.missing_run: dict[int, int] = {}  # agent -> steps in a row of the current run without its input
         self.retry_at = 0.0
         SWARM_AGENTS_ALIVE.labels(*self.ids).set(0)
-        SWARM_STEPS_LOST.labels(*self.ids)  # at 0 from the start, so that increase() sees the first ones
-        SWARM_RECORD_WRITE_ERRORS.labels(*self.ids)
+        self._zero_counters()
         swarm = config.swarm
         self.subscribe("run", keys.run_key(swarm))
         self.subscribe("stats", keys.stats_key(swarm))  # the agents' AgentStats and the simulator's StepRecord
@@ -229,8 +228,15 @@ class MetricsNode(Node):
         for gauge in GAUGES:
             gauge.clear()
         self.ids = (self.config.swarm, codec, version)
-        SWARM_STEPS_LOST.labels(*self.ids)  # the counters' new series at 0, so that increase() sees their first steps
+        self._zero_counters()
+
+    def _zero_counters(self) -> None:
+        """Returns nothing; makes the counters the alerts watch exist at 0 in the current series (new at each codec
+        version): increase() sees no rise in a series whose first sample already holds it (issue 28's soak)."""
+        SWARM_STEPS_LOST.labels(*self.ids)
         SWARM_RECORD_WRITE_ERRORS.labels(*self.ids)
+        for reason in ("finished", "unfinished", "interrupted"):
+            SWARM_RUNS.labels(*self.ids, reason)
 
     def _agents_up(self) -> None:
         """Returns nothing; sets the alive count and one up/down series per known agent."""
