@@ -131,5 +131,21 @@ RUN --mount=type=secret,id=pip_cert --mount=type=bind,from=torch_wheels,target=/
 USER 10001:10001
 CMD ["dmpc", "codec-trainer", "--help"]
 
+# tools: the offline tools (tools/reproduce for the cluster's workers), not in the runtime's context:
+# `--build-context tools=./tools` (deploy/images.sh --cluster, compose's profile cluster).
+FROM scratch AS tools
+
+# cluster: a Dask scheduler or worker for `dmpc reproduce --cluster` (issue 31, docs/CLUSTER.md): the trainer
+# (gcc for every formation size's kernels) with the extra `cluster` and tools/ beside the app.
+FROM trainer AS cluster
+USER 0:0
+RUN --mount=type=secret,id=pip_cert \
+    if [ -s /run/secrets/pip_cert ]; then export PIP_CERT=/run/secrets/pip_cert; fi \
+    && python -m pip install -q --only-binary=:all: -c /tmp/requirements-runtime.txt dask==2026.11.0 distributed==2026.11.0
+COPY --from=tools --chown=10001:10001 . /app/tools
+ENV PYTHONPATH=/app
+USER 10001:10001
+CMD ["dask", "scheduler", "--port", "8786"]
+
 # runtime: the agent runtime image, last so that a plain `docker build .` gives it.
 FROM app AS runtime

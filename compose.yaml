@@ -183,22 +183,16 @@ services:
   # it from other machines.
   cluster-scheduler:
     image: ${DMPC_CLUSTER_IMAGE:-dmpc-cluster:local}
-    build:
+    build:  # deploy/images.sh --cluster builds it too, with pip's CA bundle as a build secret
       context: .
+      target: cluster
       additional_contexts:
         tools: ./tools
-      dockerfile_inline: |
-        FROM ${DMPC_TRAINER_IMAGE:-dmpc-trainer:local}
-        USER 0:0
-        RUN python -m pip install -q --only-binary=:all: -c /tmp/requirements-runtime.txt dask==2026.11.0 distributed==2026.11.0
-        COPY --from=tools --chown=10001:10001 . /app/tools
-        USER 10001:10001
     profiles: [cluster]
     restart: unless-stopped
     logging: *logging
     init: true
     environment: &cluster-env
-      PYTHONPATH: /app  # tools/ came after the image's editable install
       # Dask's own diagnostics slowed, as `--cluster local:N` has them (tools/reproduce/cluster.py QUIET)
       DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL: 1s
       DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL: 5s

@@ -4,6 +4,7 @@
 #   deploy/images.sh                     # runtime for amd64 and arm64, and the offline Prometheus
 #   deploy/images.sh --arch amd64        # only some architectures (comma-separated)
 #   deploy/images.sh --trainer           # also dmpc-trainer:local (torch CPU) for this machine: compose profile trainer
+#   deploy/images.sh --trainer --cluster # and dmpc-cluster:local (the trainer with Dask and tools/): profile cluster
 #   PYTHON_IMAGE=python:3.11-slim-bookworm deploy/images.sh     # force the official base image
 #
 # Tags: dmpc-agent:<version>-<arch> for each architecture, dmpc-agent:local for this machine's one
@@ -19,11 +20,13 @@ cd "$(dirname "$0")/.."
 
 arches="amd64,arm64"
 trainer=0
+cluster=0
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --arch) arches="${2:?--arch needs a value}"; shift 2 ;;
         --trainer) trainer=1; shift ;;
-        *) echo "usage: deploy/images.sh [--arch amd64,arm64] [--trainer]" >&2; exit 2 ;;
+        --cluster) cluster=1; trainer=1; shift ;;
+        *) echo "usage: deploy/images.sh [--arch amd64,arm64] [--trainer] [--cluster]" >&2; exit 2 ;;
     esac
 done
 start=$SECONDS
@@ -88,6 +91,16 @@ for arch in "${wanted[@]}"; do
             echo "images.sh: dmpc-trainer:local in $((SECONDS - t0)) s" >&2
             rm -f build/images-trainer.log
             tags+=(dmpc-trainer:local)
+            if [[ $cluster == 1 ]]; then
+                t0=$SECONDS
+                docker buildx build --load --progress=plain --platform "linux/$arch" --target cluster \
+                    --build-arg "PYTHON_IMAGE=$base" "${context[@]}" --build-context tools=./tools "${secret[@]}" \
+                    -t dmpc-cluster:local . > build/images-cluster.log 2>&1 \
+                    || { tail -n 40 build/images-cluster.log >&2; echo "images.sh: dmpc-cluster:local failed (log build/images-cluster.log)" >&2; exit 1; }
+                echo "images.sh: dmpc-cluster:local in $((SECONDS - t0)) s" >&2
+                rm -f build/images-cluster.log
+                tags+=(dmpc-cluster:local)
+            fi
         fi
     fi
 done

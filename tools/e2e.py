@@ -23,6 +23,9 @@
 4. The Pi path, emulated: agent-3 runs the arm64 image (qemu-user) beside three amd64 agents in a
    sync run; its plans are counted in the record, and its compute time per iteration is reported.
 5. `docker compose down -v` leaves no container, network or volume of the project.
+5b. The profile `cluster` (a Dask scheduler and two workers from dmpc-cluster:local): a small sweep of
+   `dmpc reproduce table-h20 --cluster tcp://127.0.0.1:8786` from this machine writes the records of the same sweep
+   on the local process pool (`--workers 2`), every field but wall_seconds equal.
 6. `dmpc fleet` on the local engine as the Pis' Docker host: the image loaded from a tar, two agent
    containers started with their own credentials and healthy, a secured sync run of a `dmpc simulator`
    on this machine with them (a `dmpc router` with the swarm's router.json5), stop.
@@ -221,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="no `dmpc fleet` phase (it deploys to this machine's default engine, unix:///var/run/docker.sock)")
     p.add_argument("--duration-s", type=float, default=30.0, help="simulated time of the realtime run")
     p.add_argument("--codec", default="shred")
+    p.add_argument("--skip-cluster", action="store_true", help="no `cluster` profile phase")
     args = p.parse_args(argv)
     started = time.monotonic()
     result: dict = {}
@@ -244,8 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_build:
             log("building the images (deploy/images.sh)")
             arches = "amd64" if args.skip_arm64 else "amd64,arm64"
-            out = subprocess.run(["deploy/images.sh", "--arch", arches, "--trainer"], cwd=REPO, text=True, capture_output=True,
-                                 timeout=3600)
+            out = subprocess.run(["deploy/images.sh", "--arch", arches, "--trainer",
+                                  *([] if args.skip_cluster else ["--cluster"])], cwd=REPO, text=True,
+                                 capture_output=True, timeout=3600)
             if out.returncode != 0:
                 raise E2EError(f"deploy/images.sh failed: {out.stderr[-3000:]}")
             result["images"] = json.loads(out.stdout.strip().splitlines()[-1])["images"]
@@ -339,6 +344,10 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_arm64:
             result["arm64"] = arm64_phase(env)
         compose("down", "-v", "--remove-orphans")
+        if not args.skip_cluster:
+            result["cluster"] = cluster_phase(env)
+            log(f"cluster: {result['cluster']['runs']} runs on {result['cluster']['workers']} workers, the records of "
+                "the local pool")
         if not args.skip_fleet:
             result["fleet"] = fleet_phase(secrets_dir)
         label = f"label=com.docker.compose.project={PROJECT}"
@@ -362,6 +371,45 @@ def main(argv: list[str] | None = None) -> int:
     result["seconds"] = round(time.monotonic() - started)
     print(json.dumps(result))
     return 0
+
+
+CLUSTER_SWEEP = ["table-h20", "--scenarios", "1", "--codecs", "none", "f16", "--agents", "2", "3"]
+
+
+def cluster_phase(env: dict[str, str]) -> dict:
+    """Returns the profile `cluster`'s check: the records of a small sweep through its scheduler and two workers,
+    compared with those of the same sweep on this machine's process pool (all but wall_seconds, bit for bit)."""
+    compose = Compose({**env, "COMPOSE_PROFILES": "cluster"})
+    work = Path(tempfile.mkdtemp(prefix="dmpc-e2e-cluster-"))
+    services = ["cluster-scheduler", "cluster-worker-0", "cluster-worker-1"]
+    try:
+        log("profile cluster: a Dask scheduler and two workers")
+        compose("up", "-d", *services, timeout=600)
+
+        def healthy():
+            states = {c["Service"]: c.get("Health") for c in compose.containers()}
+            return all(states.get(s) == "healthy" for s in services)
+
+        wait("the cluster's scheduler and workers to be healthy", healthy, 180)
+        dmpc = [sys.executable, "-m", "commands.cli", "reproduce", *CLUSTER_SWEEP]
+        records = {}
+        for name, how in (("cluster", ["--cluster", "tcp://127.0.0.1:8786"]), ("local", ["--workers", "2"])):
+            out = subprocess.run([*dmpc, *how, "--out", str(work / name)], cwd=REPO, text=True, capture_output=True,
+                                 timeout=1200)
+            if out.returncode != 0:
+                raise E2EError(f"dmpc reproduce {' '.join(how)} failed: {out.stderr[-2000:]}")
+            lines = (work / name / "table-h20" / "runs.jsonl").read_text().splitlines()
+            records[name] = sorted(json.dumps({k: v for k, v in json.loads(x).items() if k != "wall_seconds"},
+                                              sort_keys=True) for x in lines if x.strip())
+        if not records["cluster"] or records["cluster"] != records["local"]:
+            raise E2EError(f"the cluster's {len(records['cluster'])} records differ from the local pool's "
+                           f"{len(records['local'])}")
+        sessions = (work / "cluster" / "table-h20" / "sessions.jsonl").read_text().splitlines()
+        workers = json.loads(sessions[-1]).get("workers")
+        return {"runs": len(records["cluster"]), "workers": workers, "records_equal": True}
+    finally:
+        compose("down", "-v", "--remove-orphans", check=False)
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def trainer_phase(compose: Compose, prometheus: str, codec: str) -> dict:

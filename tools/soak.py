@@ -891,9 +891,16 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--no-prometheus", action="store_true")
     p.add_argument("--out", default=None, help="results folder (default build/soak/<stamp>)")
     p.add_argument("--table", default=None, metavar="RESULT_JSON", help="only print the per-fault table of a result")
+    p.add_argument("--records", default=None, metavar="SOAK_FOLDER",
+                   help="only read a soak's run records again: runs, complete, the incomplete ones (one JSON line)")
     args = p.parse_args(argv)
     if args.table:
         print(markdown_table(json.loads(Path(args.table).read_text())), end="")
+        return 0
+    if args.records:
+        runs = [read_run(path.parent) for path in sorted(Path(args.records).glob("swarm/*/record.jsonl"))]
+        print(json.dumps({"runs": len(runs), "complete": sum(record_complete(r) for r in runs),
+                          "incomplete": [r["run"] for r in runs if not record_complete(r)]}))
         return 0
     if args.seconds < 30 or args.run_s < 5:
         print("soak: --seconds must be at least 30 and --run-s at least 5", file=sys.stderr)
