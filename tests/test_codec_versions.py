@@ -97,7 +97,7 @@ def test_a_store_with_the_swarms_key_refuses_an_unsigned_upload(shipped, tmp_pat
     assert store.add(_version(shipped, tmp_path, 2, key=pem), public).version == 2
 
 
-def test_the_server_stores_an_upload_announces_it_and_serves_every_version(shipped, tmp_path):
+def test_the_server_stores_an_upload_announces_it_and_serves_every_version(shipped, tmp_path, monkeypatch):
     port = _free_port()
     config = CodecServerConfig(swarm="versions", mode="peer", listen=[f"tcp/127.0.0.1:{port}"],
                                no_multicast_scouting=True, models=shipped, versions=tmp_path / "versions")
@@ -129,6 +129,16 @@ def test_the_server_stores_an_upload_announces_it_and_serves_every_version(shipp
             assert str(pinned[0].key_expr).endswith("codec/shred@1")
             every = [r.ok for r in session.get(keys.codec_key("versions", "*"), timeout=5) if r.ok]
             assert [str(r.key_expr).rsplit("/", 1)[1] for r in every] == ["shred"], "codec/* is one reply per codec"
+            # an agent's fetch of version 2 leaves nothing in the temporary folder (found by the soak: one folder per
+            # version fetched)
+            from services.agent.codec import codec_version, fetch_codec
+
+            temporary = tmp_path / "tmp"
+            temporary.mkdir()
+            monkeypatch.setattr(tempfile, "tempdir", str(temporary))
+            fetched = fetch_codec(session, "versions", "shred", 2, 5.0, None)
+            assert codec_version(fetched) == 2 and np.isfinite(fetched.decode(fetched.encode(np.zeros((1, 20, 2))), 20)).all()
+            assert not list(temporary.iterdir())
             sub.undeclare()
     finally:
         stop.set()

@@ -88,10 +88,13 @@ def fetch_codec(session: zenoh.Session, swarm: str, name: str, version: int | No
     for reply in session.get(keys.codec_key(swarm, name, version), timeout=timeout_s):
         if reply.ok is None:
             continue
-        root = Path(tempfile.mkdtemp(prefix="dmpc-codec-"))
-        (root / name).mkdir()
-        served = manifest_version(unpack_bundle(reply.ok.payload.to_bytes(), root / name, public_key))
-        if version is not None and served != version:
-            raise BundleError(f"asked for {name}@{version}, the server answered version {served}")
-        return make_codec(name, InputBox(), root)
+        # The sessions read the files as they load: the folder goes once the codec is made (each version fetched
+        # used to leave one in the temporary folder, a tmpfs in many containers: found by issue 28's soak).
+        with tempfile.TemporaryDirectory(prefix="dmpc-codec-") as folder:
+            root = Path(folder)
+            (root / name).mkdir()
+            served = manifest_version(unpack_bundle(reply.ok.payload.to_bytes(), root / name, public_key))
+            if version is not None and served != version:
+                raise BundleError(f"asked for {name}@{version}, the server answered version {served}")
+            return make_codec(name, InputBox(), root)
     return None
