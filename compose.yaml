@@ -193,7 +193,7 @@ services:
     logging: *logging
     init: true
     environment: &cluster-env
-      # Dask's own diagnostics slowed, as `--cluster local:N` has them (tools/reproduce/cluster.py QUIET)
+      # Dask's own diagnostics slowed, as `--cluster local:N` has them (services/common/cluster.py QUIET)
       DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL: 1s
       DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL: 5s
       DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED: "False"

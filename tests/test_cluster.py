@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from services.common.cluster import local_cluster, parse
 from services.common.errors import UsageError
-from tools.reproduce.cluster import local_cluster, parse
 from tools.reproduce.main import Job, batches, read_records, run_jobs
 
 try:
@@ -144,3 +144,28 @@ def test_a_killed_client_resumes_from_what_is_on_disk(tmp_path, reference, clust
     assert f"{len(on_disk)} already done, {len(JOBS) - len(on_disk)} to go" in capsys.readouterr().err
     assert _without_timing(records) == reference
     assert sorted(_without_timing(read_records(log))) == sorted(reference)
+
+
+def test_a_worker_imports_the_batches_module_without_matplotlib():
+    """Found by make e2e: the cluster image has no matplotlib, and its workers import tools.reproduce.main for
+    run_batch; the figures are imported where the report draws them."""
+    code = "import sys; sys.modules['matplotlib'] = None; import tools.reproduce.main as m; print(m.run_batch.__name__)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0 and done.stdout.strip() == "run_batch", done.stderr[-2000:]
+
+
+def test_the_codec_trainings_of_a_build_run_as_tasks_of_a_local_cluster(tmp_path):
+    """`dmpc train build --cluster local:2`: each codec's training is a task; the bundles export and pass their parity
+    check as after the process pool (trainings stop on time boxes, so the weights are not compared bit for bit)."""
+    pytest.importorskip("torch")
+    out, work = tmp_path / "models", tmp_path / "work"
+    done = subprocess.run([sys.executable, "-m", "commands.cli", "train", "build", "--quick", "--codecs", "shred,ae",
+                           "--cluster", "local:2", "--work", str(work), "--out", str(out)],
+                          capture_output=True, text=True, timeout=900, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "train: 2 trainings on cluster local:2: 2 workers" in done.stderr
+    assert {"train: shred finished", "train: ae finished"} <= {line.split(" (")[0] for line in done.stderr.splitlines()}
+    for name in ("shred", "ae"):
+        manifest = json.loads((out / name / "manifest.json").read_text())
+        assert manifest["name"] == name and (work / "checkpoints" / f"{name}.json").exists()

@@ -100,8 +100,9 @@ def progress(work: Path, codecs: list[str], max_epochs: int) -> list[str]:
     return lines
 
 
-def build(config: BuildConfig) -> dict:
-    """Returns {codec: manifest} after recording, training, exporting and parity-checking every codec."""
+def build(config: BuildConfig, cluster: str | None = None) -> dict:
+    """Returns {codec: manifest} after recording, training, exporting and parity-checking every codec (the trainings
+    as tasks of the Dask cluster `cluster` names, local:N or a scheduler's address, when one is given)."""
     from training.record import load
 
     started = time.perf_counter()
@@ -130,7 +131,14 @@ def build(config: BuildConfig) -> dict:
         todo.append((name, str(data_path), box_upper, config.train, str(config.work), known_as))
     # The slow LSTM-decoded codecs first, so the two workers finish together.
     todo.sort(key=lambda j: j[0].removesuffix(SCALED_SUFFIX) in ("shred", "ae"))
-    if todo:
+    if todo and cluster is not None:  # each codec's training one task; the work folder must be one they all see
+        from services.common import cluster as engine
+
+        with engine.connect(cluster) as client:
+            print(f"train: {len(todo)} trainings on {engine.describe(cluster, client)}", file=sys.stderr, flush=True)
+            for rec in engine.results(client, _train_one, todo, name="train"):
+                print(f"train: {rec['arch']['name']} finished ({rec['validation_loss']:.3e})", file=sys.stderr, flush=True)
+    elif todo:
         with multiprocessing.get_context("spawn").Pool(min(config.train.workers, len(todo)), initializer=configure_core) as pool:
             for rec in pool.imap_unordered(_train_one, todo):
                 print(f"train: {rec['arch']['name']} finished ({rec['validation_loss']:.3e})", file=sys.stderr, flush=True)
@@ -243,6 +251,9 @@ def train_parser() -> argparse.ArgumentParser:
                             "lr 1e-3) instead of an Optuna search; the manifest says what the paper leaves open")
         s.add_argument("--arch-from", type=Path, default=None,
                        help="models folder: each <name>-s takes the settings of <name>'s bundle there (no search)")
+        s.add_argument("--cluster", default=None, metavar="local:N|ADDRESS",
+                       help="train the codecs as tasks of a Dask cluster (the extra `cluster`; its workers must see "
+                            "--work at the same path: docs/CLUSTER.md)")
         s.add_argument("--signing-key", type=Path, default=None,
                        help="codec-signing.key of `dmpc secure init`: sign every exported bundle (manifest.sig)")
     w = sub.add_parser("weights", allow_abbrev=False,
@@ -280,6 +291,10 @@ def train_cli(argv: list[str]) -> int:
                                 workers=args.workers, **horizons), Path(args.out))
             return 0
         config = _build_config(args)
+        if getattr(args, "cluster", None) is not None:
+            from services.common.cluster import parse
+
+            parse(args.cluster)  # a bad spec fails before any work
         if args.signing_key is not None and not args.signing_key.is_file():
             raise _UsageError(f"dmpc train: --signing-key {args.signing_key}: no such file")
     except ValidationError as err:
@@ -290,7 +305,7 @@ def train_cli(argv: list[str]) -> int:
         print(str(err).splitlines()[0], file=sys.stderr)
         return 2
     if args.action == "build":
-        build(config)
+        build(config, args.cluster)
     else:
         from training.record import load
 

@@ -4,7 +4,7 @@
     python -m tools.bench.cluster --quick    # a short look
 
 `make bench` (tools/bench/main.py) adds these rows to BENCHMARKS.md. One sweep of N = 4 batches goes through the
-spawn Pool of `--workers 2` and through the LocalCluster of `--cluster local:2` (tools.reproduce.cluster), both
+spawn Pool of `--workers 2` and through the LocalCluster of `--cluster local:2` (services.common.cluster), both
 started and warmed up once, then alternated; the overhead is counted in CPU seconds, which other work on a shared
 machine disturbs less than wall time. Every sweep's records are held to the first sweep's, bit for bit but
 wall_seconds.
@@ -49,7 +49,7 @@ def measure(n_batches: int, per_batch: int, duration_s: float, repeats: int) -> 
     its worker processes and of this process (the pool's result threads; the cluster's scheduler and nannies)."""
     import psutil  # a dependency of distributed
 
-    from tools.reproduce import cluster
+    from services.common import cluster
 
     jobs = [Job("table-h20", "none", 4, 20, seed, duration_s) for seed in range(n_batches * per_batch)]
     parts = batches(jobs, per_batch)
@@ -86,7 +86,7 @@ def markdown(quick: bool) -> list[str]:
     """Returns the BENCHMARKS.md rows of the cluster engine's overhead (a note instead when dask is missing)."""
     n_batches, per_batch, duration_s, repeats = (4, 2, 40.0, 1) if quick else (8, 2, 100.0, 5)
     rows = ["## Reproduce: the cluster engine's overhead (issue 31)", "",
-            f"`dmpc reproduce --cluster local:{WORKERS}` (Dask distributed, tools/reproduce/cluster.py) against "
+            f"`dmpc reproduce --cluster local:{WORKERS}` (Dask distributed, services/common/cluster.py) against "
             f"`--workers {WORKERS}` (a spawn process pool):",
             f"the same {n_batches} batches of {per_batch} scenarios, N = 4, H = 20, p_bar = 3, {duration_s:g} s, codec "
             f"`none`, through both engines in one process, each started and warmed up once, then alternated; median of "

@@ -9,7 +9,7 @@ the records). Runs that share everything but the scenario seed go through the ba
 (dmpc.batch, up to BATCH_SCENARIOS at a time; each run equals its `dmpc simulate` run). Every finished batch's runs are appended to
 results/<NAME>/runs.jsonl at once, so a rerun continues where the last one stopped (a crash
 loses only the batches in flight). `--cluster local:N` or `--cluster ADDRESS` runs the batches as tasks of a Dask
-cluster instead of the local process pool, with the same records and resuming (tools/reproduce/cluster.py,
+cluster instead of the local process pool, with the same records and resuming (services/common/cluster.py,
 docs/CLUSTER.md). Tables are written as CSV and Markdown, figures as PNG.
 """
 
@@ -29,11 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from dmpc.onnx_codec import SCALED_SUFFIX
+from services.common import cluster as cluster_engine
 from services.common.environment import configure_core
 from services.common.errors import UsageError
 from services.common.runs import Progress
-from tools.reproduce import cluster as cluster_engine
-from tools.reproduce.figures import cdf_figure, channel_figure, value_figure
 
 ROOT = Path(__file__).resolve().parents[2]
 EXPERIMENTS = ("table-h20", "table-horizons", "cdf-y", "table-channel")
@@ -246,7 +245,7 @@ def parse_records(text: str) -> list[dict]:
 def run_jobs(jobs: list[Job], log: Path, workers: int, label: str, cluster: str | None = None,
              on_batch: Callable[[list[dict]], None] | None = None) -> list[dict]:
     """Returns the records of all jobs, running only those not in `log` yet (resumable): in `workers` processes, or
-    as tasks on the Dask cluster that `cluster` names (local:N or a scheduler's address: tools.reproduce.cluster).
+    as tasks on the Dask cluster that `cluster` names (local:N or a scheduler's address: services.common.cluster).
     on_batch, if given, is called with each batch's records once they are on disk."""
     log.parent.mkdir(parents=True, exist_ok=True)
     text = log.read_text(errors="replace") if log.exists() else ""
@@ -399,6 +398,9 @@ def _save(fig, path: Path) -> None:
 
 def report(name: str, records: list[dict], out_dir: Path) -> str:
     """Returns the Markdown of one experiment's tables; writes CSV, Markdown and PNG into out_dir."""
+    # here, not at the top: a cluster's workers import this module for run_batch, and need no matplotlib
+    from tools.reproduce.figures import cdf_figure, channel_figure, value_figure
+
     out_dir.mkdir(parents=True, exist_ok=True)
     if not records:
         text = f"### {name}\n\nNo runs (every run was filtered out by --agents/--codecs).\n"

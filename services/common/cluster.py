@@ -1,9 +1,12 @@
-"""The cluster engine of `dmpc reproduce --cluster`: Dask distributed, the optional extra `cluster` (docs/CLUSTER.md).
+"""The cluster engine of the offline jobs' `--cluster`: Dask distributed, the optional extra `cluster` (docs/CLUSTER.md).
 
     dmpc reproduce table-h20 --scenarios 5 --cluster local:2        # a local cluster of 2 worker processes
     dmpc reproduce table-h20 --cluster tcp://scheduler:8786         # the scheduler of an existing cluster
+    dmpc train build --quick --cluster local:2                      # each codec's training a task
 
-Each batch of tools.reproduce.main.batches is one task. Results come back to the client as tasks finish
+Here, in services.common, because both tools/ (`dmpc reproduce`) and training/ (`dmpc train build`) use it and
+training/ may not import tools/; no service imports it. Each batch of tools.reproduce.main.batches is one task,
+and each codec's training of training.main.build. Results come back to the client as tasks finish
 (`as_completed`) and the client writes them (tools.reproduce.main.run_jobs), so runs.jsonl and resuming are the same
 as with --workers. When a worker is lost, the scheduler gives its tasks to other workers (a task that was on
 `distributed.scheduler.allowed-failures` lost workers, default 3, is blamed and fails the sweep); a task that raises
@@ -31,7 +34,7 @@ RETRIES = 2  # an exception in a task (a full disk on one worker, say); lost wor
 QUIET = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
          "distributed.admin.tick.interval": "1s", "distributed.admin.system-monitor.interval": "5s",
          "distributed.worker.profile.enabled": False}
-EXTRA = "dmpc reproduce --cluster needs the extra `cluster` (pip install -e '.[cluster]'; docs/CLUSTER.md)"
+EXTRA = "--cluster needs the extra `cluster` (pip install -e '.[cluster]'; docs/CLUSTER.md)"
 
 
 def parse(spec: str) -> int | str:
@@ -39,10 +42,10 @@ def parse(spec: str) -> int | str:
     if spec.startswith(LOCAL):
         count = spec[len(LOCAL):]
         if not count.isdigit() or int(count) < 1:
-            raise UsageError(f"dmpc reproduce: --cluster {spec!r}: local:N needs a whole number N >= 1")
+            raise UsageError(f"--cluster {spec!r}: local:N needs a whole number N >= 1")
         return int(count)
     if not spec or spec != spec.strip() or ":" not in spec:
-        raise UsageError(f"dmpc reproduce: --cluster {spec!r}: give local:N or a scheduler's address (tcp://HOST:PORT)")
+        raise UsageError(f"--cluster {spec!r}: give local:N or a scheduler's address (tcp://HOST:PORT)")
     return spec
 
 
