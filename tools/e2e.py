@@ -25,7 +25,8 @@
 5. `docker compose down -v` leaves no container, network or volume of the project.
 5b. The profile `cluster` (a Dask scheduler and two workers from dmpc-cluster:local): a small sweep of
    `dmpc reproduce table-h20 --cluster tcp://127.0.0.1:8786` from this machine writes the records of the same sweep
-   on the local process pool (`--workers 2`), every field but wall_seconds equal.
+   on the process pool of `--workers 2` in the cluster's image, every field but wall_seconds equal (this machine's
+   own pool is another numpy, OpenBLAS and gcc: whether it agrees too is reported, not required).
 6. `dmpc fleet` on the local engine as the Pis' Docker host: the image loaded from a tar, two agent
    containers started with their own credentials and healthy, a secured sync run of a `dmpc simulator`
    on this machine with them (a `dmpc router` with the swarm's router.json5), stop.
@@ -347,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_cluster:
             result["cluster"] = cluster_phase(env)
             log(f"cluster: {result['cluster']['runs']} runs on {result['cluster']['workers']} workers, the records of "
-                "the local pool")
+                "the image's process pool (this machine's: "
+                f"{'equal' if result['cluster']['records_equal_to_this_machines_pool'] else 'not equal'})")
         if not args.skip_fleet:
             result["fleet"] = fleet_phase(secrets_dir)
         label = f"label=com.docker.compose.project={PROJECT}"
@@ -373,15 +375,35 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-CLUSTER_SWEEP = ["table-h20", "--scenarios", "1", "--codecs", "none", "f16", "--agents", "2", "3"]
+CLUSTER_SWEEP = ("table-h20", 1, ("none", "f16"), (2, 3))  # experiment, scenarios, codecs, formation sizes
+# The same sweep on the process pool of --workers 2, inside the cluster's image (its numpy, OpenBLAS and gcc): records
+# are bit for bit only within one software environment (tests/reference_runs.py), and the host's is not the image's.
+LOCAL_SWEEP = """
+import sys
+from pathlib import Path
+from tools.reproduce.main import jobs_for, run_jobs
+if __name__ == "__main__":  # the pool spawns its workers
+    name, scenarios, codecs, sizes = {sweep!r}
+    jobs = [j for j in jobs_for(name, scenarios, list(codecs)) if j.agents in sizes]
+    run_jobs(jobs, Path(sys.argv[1]), 2, "local")
+"""
+
+
+def _comparable(text: str) -> list[str]:
+    """Returns the records of a runs.jsonl, each as sorted JSON without wall_seconds, sorted."""
+    return sorted(json.dumps({k: v for k, v in json.loads(x).items() if k != "wall_seconds"}, sort_keys=True)
+                  for x in text.splitlines() if x.strip())
 
 
 def cluster_phase(env: dict[str, str]) -> dict:
-    """Returns the profile `cluster`'s check: the records of a small sweep through its scheduler and two workers,
-    compared with those of the same sweep on this machine's process pool (all but wall_seconds, bit for bit)."""
+    """Returns the profile `cluster`'s check: a small sweep from this machine through its scheduler and two workers
+    writes the records of the same sweep on the process pool of --workers 2 in the cluster's image (all but
+    wall_seconds, bit for bit); and whether they also equal this machine's own pool's (another environment)."""
     compose = Compose({**env, "COMPOSE_PROFILES": "cluster"})
     work = Path(tempfile.mkdtemp(prefix="dmpc-e2e-cluster-"))
     services = ["cluster-scheduler", "cluster-worker-0", "cluster-worker-1"]
+    name, scenarios, codecs, sizes = CLUSTER_SWEEP
+    flags = [name, "--scenarios", str(scenarios), "--codecs", *codecs, "--agents", *map(str, sizes)]
     try:
         log("profile cluster: a Dask scheduler and two workers")
         compose("up", "-d", *services, timeout=600)
@@ -391,22 +413,23 @@ def cluster_phase(env: dict[str, str]) -> dict:
             return all(states.get(s) == "healthy" for s in services)
 
         wait("the cluster's scheduler and workers to be healthy", healthy, 180)
-        dmpc = [sys.executable, "-m", "commands.cli", "reproduce", *CLUSTER_SWEEP]
         records = {}
-        for name, how in (("cluster", ["--cluster", "tcp://127.0.0.1:8786"]), ("local", ["--workers", "2"])):
-            out = subprocess.run([*dmpc, *how, "--out", str(work / name)], cwd=REPO, text=True, capture_output=True,
-                                 timeout=1200)
+        for where, how in (("cluster", ["--cluster", "tcp://127.0.0.1:8786"]), ("host", ["--workers", "2"])):
+            out = subprocess.run([sys.executable, "-m", "commands.cli", "reproduce", *flags, *how, "--out",
+                                  str(work / where)], cwd=REPO, text=True, capture_output=True, timeout=1200)
             if out.returncode != 0:
                 raise E2EError(f"dmpc reproduce {' '.join(how)} failed: {out.stderr[-2000:]}")
-            lines = (work / name / "table-h20" / "runs.jsonl").read_text().splitlines()
-            records[name] = sorted(json.dumps({k: v for k, v in json.loads(x).items() if k != "wall_seconds"},
-                                              sort_keys=True) for x in lines if x.strip())
-        if not records["cluster"] or records["cluster"] != records["local"]:
-            raise E2EError(f"the cluster's {len(records['cluster'])} records differ from the local pool's "
-                           f"{len(records['local'])}")
-        sessions = (work / "cluster" / "table-h20" / "sessions.jsonl").read_text().splitlines()
-        workers = json.loads(sessions[-1]).get("workers")
-        return {"runs": len(records["cluster"]), "workers": workers, "records_equal": True}
+            records[where] = _comparable((work / where / name / "runs.jsonl").read_text())
+        compose("exec", "-T", "cluster-scheduler", "python", "-c", LOCAL_SWEEP.format(sweep=CLUSTER_SWEEP),
+                "/tmp/local-sweep/runs.jsonl", timeout=1200)
+        records["image"] = _comparable(compose("exec", "-T", "cluster-scheduler", "cat", "/tmp/local-sweep/runs.jsonl"))
+        if not records["cluster"] or records["cluster"] != records["image"]:
+            raise E2EError(f"the cluster's {len(records['cluster'])} records differ from the {len(records['image'])} "
+                           "of the process pool in the same image")
+        sessions = (work / "cluster" / name / "sessions.jsonl").read_text().splitlines()
+        return {"runs": len(records["cluster"]), "workers": json.loads(sessions[-1]).get("workers"),
+                "records_equal_to_the_images_pool": True,
+                "records_equal_to_this_machines_pool": records["cluster"] == records["host"]}
     finally:
         compose("down", "-v", "--remove-orphans", check=False)
         shutil.rmtree(work, ignore_errors=True)
