@@ -327,3 +327,11 @@ def test_each_caption_says_as_many_repetitions_as_were_run():
     assert runs["n8-h20-p3"].repetitions == runs["n8-h20-p12"].repetitions
     assert f"of {runs['parking-n4-p27'].repetitions} repetitions" in captions["parking-n4-p27"]
     assert f"({runs['n8-h25-p10'].repetitions} per codec)" in captions["n8-h25-p10"]
+
+
+def test_a_table_of_none_alone_draws_one_panel():
+    """`dmpc reproduce table-h20 --codecs none` raised in matplotlib (a figure of 0 panels)."""
+    from tools.reproduce.figures import _families
+
+    assert _families(["none"]) == [("no codec: the reference alone", ["none"])]
+    assert _families([]) == []

@@ -8,6 +8,7 @@ Table for H = 20), and on the constrained shared medium full plans collapse whil
 (the paper's Table of embedded results, N = 4 / p_bar = 27).
 """
 
+import argparse
 import json
 from dataclasses import asdict
 
@@ -287,3 +288,23 @@ def test_a_killed_reproduce_writes_its_session_and_exits_as_killed(tmp_path):
     assert len(sessions) == 1 and sessions[0]["runs_total"] == 200
     records = reproduce.read_records(tmp_path / "table-h20" / "runs.jsonl")
     assert sessions[0]["runs"] < 200 and len(records) >= sessions[0]["runs"]
+
+
+def test_the_dynamic_plant_is_a_field_of_the_job_its_own_records_and_its_own_folder(tmp_path):
+    """Issue 26's like-for-like tables: `--plant dynamic` runs the same scenarios on wheel-speed limits and actuator
+    lag, records the plant, resumes apart from the kinematic runs and writes to <name>-dynamic."""
+    from dataclasses import replace
+
+    from tools.reproduce.main import run, run_batch, run_job
+
+    kinematic = jobs_for("table-h20", 1, ["none"])[0]
+    dynamic = jobs_for("table-h20", 1, ["none"], plant="dynamic")[0]
+    assert dynamic == replace(kinematic, plant="dynamic") and dynamic.key != kinematic.key
+    assert Job.from_record({k: v for k, v in run_job(kinematic).items() if k != "plant"}) == kinematic  # old records
+    ran = run_job(dynamic)
+    assert ran["plant"] == "dynamic" and ran["final_cost"] != run_job(kinematic)["final_cost"]
+    assert run_batch([dynamic])[0]["final_cost"] == ran["final_cost"]  # the batched engine on the same plant
+    args = argparse.Namespace(name="table-h20", scenarios=1, codecs=["none"], agents=[2], workers=1, cluster=None,
+                              out=str(tmp_path), plant="dynamic")
+    records, _ = run(args)["table-h20"]
+    assert [r["plant"] for r in records] == ["dynamic"] and (tmp_path / "table-h20-dynamic" / "runs.jsonl").exists()

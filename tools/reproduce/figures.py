@@ -356,9 +356,10 @@ def _families(codecs: Iterable[str]) -> list[tuple[str, list[str]]]:
     paper = [c for c in codecs if c in PAPER_CODECS]
     rest = [c for c in codecs if c not in paper and c not in variants]
     ref = ["none"] if "none" in codecs else []
-    return [(title, ref + [c for c in cs if c != "none"] if k else cs) for k, (title, cs) in enumerate(
+    panels = [(title, ref + [c for c in cs if c != "none"] if k else cs) for k, (title, cs) in enumerate(
         (("the paper's codecs", paper), ("their scale-equivariant variants (issue 14)", variants),
          ("baselines", rest))) if [c for c in cs if c != "none"]]
+    return panels or ([("no codec: the reference alone", ref)] if ref else [])  # `--codecs none` draws a panel too
 
 
 def _number(cell) -> float | None:

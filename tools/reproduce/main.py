@@ -23,7 +23,7 @@ import sys
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +92,7 @@ class Job:
     channel: str = "ideal"
     half_width_m: float = 20.0
     family: str = "random"  # dmpc.scenarios.FAMILIES
+    plant: str = "kinematic"  # dmpc.plant: the prediction model itself, or "dynamic" (issue 26's like-for-like tables)
 
     @property
     def key(self) -> str:
@@ -124,8 +125,12 @@ def codecs_for(horizon: int) -> list[str]:
     return names
 
 
-def jobs_for(name: str, scenarios: int | None, codecs: list[str] | None) -> list[Job]:
-    """Returns the runs of one experiment; `scenarios` caps the paper's count per cell."""
+def jobs_for(name: str, scenarios: int | None, codecs: list[str] | None, plant: str = "kinematic") -> list[Job]:
+    """Returns the runs of one experiment on `plant`; `scenarios` caps the paper's count per cell."""
+    return [replace(j, plant=plant) for j in _paper_jobs(name, scenarios, codecs)]
+
+
+def _paper_jobs(name: str, scenarios: int | None, codecs: list[str] | None) -> list[Job]:
 
     def count(paper: int) -> int:
         return min(paper, scenarios) if scenarios else paper
@@ -183,7 +188,7 @@ def run_job(job: Job) -> dict:
 
     codec, size, solver = _runtime(job)
     res = simulate(job.scenario, job.horizon, job.duration_s, solver, codec, parse_channel(job.channel, seed=job.seed),
-                   plan_bytes=lambda _: size)
+                   plant=job.plant, plan_bytes=lambda _: size)
     return _record(job, res, size)
 
 
@@ -192,7 +197,7 @@ BATCH_SCENARIOS = 50  # scenarios per batched run: enough to amortise the Python
 
 def _batch_key(job: Job) -> tuple:
     return (job.experiment, job.codec, job.agents, job.horizon, job.iterations, job.channel, job.duration_s,
-            job.half_width_m, job.family)
+            job.half_width_m, job.family, job.plant)
 
 
 def _cost(batch: list[Job]) -> float:
@@ -218,7 +223,7 @@ def run_batch(jobs: list[Job]) -> list[dict]:
     codec, size, solver = _runtime(first)
     scenarios = [j.scenario for j in jobs]
     channels = [parse_channel(j.channel, seed=j.seed) for j in jobs]
-    results = simulate_batch(scenarios, first.horizon, first.duration_s, solver, codec, channels,
+    results = simulate_batch(scenarios, first.horizon, first.duration_s, solver, codec, channels, plant=first.plant,
                              plan_bytes=lambda _: size)
     return [_record(j, res, size) for j, res in zip(jobs, results, strict=True)]
 
@@ -462,6 +467,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenarios", type=int, default=None, help="cap on scenarios per table cell (default: the paper's)")
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
     ap.add_argument("--agents", type=int, nargs="+", default=None, help="only these formation sizes N")
+    ap.add_argument("--plant", default="kinematic", choices=["kinematic", "dynamic"],
+                    help="the simulated robots: the prediction model itself, or wheel-speed limits and actuator lag as "
+                         "the paper's simulator (records in <out>/<name>-dynamic)")
     ap.add_argument("--workers", type=int, default=max(mp.cpu_count(), 1), help="processes (default: every core)")
     ap.add_argument("--cluster", default=None, metavar="local:N|ADDRESS",
                     help="run the batches as tasks on a Dask cluster instead: local:N starts one of N worker processes, "
@@ -484,8 +492,10 @@ def run(args: argparse.Namespace) -> dict[str, tuple[list[dict], str]]:
         cluster_engine.parse(args.cluster)  # a bad spec fails before any work
     sections: dict[str, tuple[list[dict], str]] = {}
     for name in names:
-        out = Path(args.out) / name
-        jobs = [j for j in jobs_for(name, args.scenarios, args.codecs) if not args.agents or j.agents in args.agents]
+        plant = getattr(args, "plant", "kinematic")
+        out = Path(args.out) / (name if plant == "kinematic" else f"{name}-{plant}")
+        jobs = [j for j in jobs_for(name, args.scenarios, args.codecs, plant)
+                if not args.agents or j.agents in args.agents]
         records = run_jobs(jobs, out / "runs.jsonl", args.workers, name, args.cluster)
         sections[name] = (records, report(name, records, out))
         print(f"{name}: tables and figure in {out}/", file=sys.stderr)
