@@ -468,8 +468,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--codecs", nargs="+", default=None, help="only these codecs")
     ap.add_argument("--agents", type=int, nargs="+", default=None, help="only these formation sizes N")
     ap.add_argument("--plant", default="kinematic", choices=["kinematic", "dynamic"],
-                    help="the simulated robots: the prediction model itself, or wheel-speed limits and actuator lag as "
-                         "the paper's simulator (records in <out>/<name>-dynamic)")
+                    help="dynamic: wheel-speed limits and actuator lag, as the paper's simulator (<out>/<name>-dynamic)")
     ap.add_argument("--workers", type=int, default=max(mp.cpu_count(), 1), help="processes (default: every core)")
     ap.add_argument("--cluster", default=None, metavar="local:N|ADDRESS",
                     help="run the batches as tasks on a Dask cluster instead: local:N starts one of N worker processes, "
@@ -494,8 +493,7 @@ def run(args: argparse.Namespace) -> dict[str, tuple[list[dict], str]]:
     for name in names:
         plant = getattr(args, "plant", "kinematic")
         out = Path(args.out) / (name if plant == "kinematic" else f"{name}-{plant}")
-        jobs = [j for j in jobs_for(name, args.scenarios, args.codecs, plant)
-                if not args.agents or j.agents in args.agents]
+        jobs = [j for j in jobs_for(name, args.scenarios, args.codecs, plant) if not args.agents or j.agents in args.agents]
         records = run_jobs(jobs, out / "runs.jsonl", args.workers, name, args.cluster)
         sections[name] = (records, report(name, records, out))
         print(f"{name}: tables and figure in {out}/", file=sys.stderr)
