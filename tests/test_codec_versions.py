@@ -10,7 +10,6 @@ import json
 import shutil
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -105,20 +104,24 @@ def test_the_server_stores_an_upload_announces_it_and_serves_every_version(shipp
     server = threading.Thread(target=serve_main, args=(config, stop), daemon=True)
     server.start()
     announced: list[CodecVersion] = []
+    newer = threading.Event()  # a version after the shipped one was announced
+
+    def on_version(sample) -> None:
+        announced.append(wire.decode(sample.payload.to_bytes(), CodecVersion))
+        if announced[-1].version > 1:
+            newer.set()
+
     refused_before = UPLOADS.labels("versions", "shred", "refused")._value.get()
     try:
         with zenoh.open(_client(port)) as session:
-            sub = session.declare_subscriber(keys.codec_version_key("versions", "*"),
-                                             lambda s: announced.append(wire.decode(s.payload.to_bytes(), CodecVersion)))
+            sub = session.declare_subscriber(keys.codec_version_key("versions", "*"), on_version)
             assert _served(session, keys.codec_key("versions", "shred")), "the server never answered"
             (first,) = [wire.decode(r.ok.payload.to_bytes(), CodecVersion)  # asked until the queryable is declared
                         for r in _served(session, keys.codec_version_key("versions", "shred"))]
             assert first.version == 1
             session.put(keys.codec_upload_key("versions", "shred"), _version(shipped, tmp_path, 2, poison=True))
             session.put(keys.codec_upload_key("versions", "shred"), _version(shipped, tmp_path, 2))
-            deadline = time.monotonic() + 20
-            while not any(a.version > 1 for a in announced) and time.monotonic() < deadline:
-                time.sleep(0.05)
+            assert newer.wait(20), "version 2 was never announced"
             # new versions announced (the server also announces its latest, version 1, as it starts)
             assert [(a.name, a.version) for a in announced if a.version > 1] == [("shred", 2)]
             assert UPLOADS.labels("versions", "shred", "refused")._value.get() == refused_before + 1
