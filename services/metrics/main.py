@@ -72,7 +72,6 @@ class MetricsNode(Node):
         self.ids = (config.swarm, "none", "1")  # IDS: the current run's codec, and the newest version its agents use
         self.known: set[str] = set()  # agent ids of the last run and every agent ever alive
         self.folders_used: set[Path] = set()  # run folders this process has recorded into
-        self.counted: dict[int, tuple[int, int]] = {}  # id(open record) -> (lost steps, failed writes) counted so far
         self.unwritten: list[AppendFile] = []  # files of finished runs whose last bytes wait for space (a full disk)
         self.missing_run: dict[int, int] = {}  # agent -> steps in a row of the current run without its input
         self.retry_at = 0.0
@@ -191,13 +190,11 @@ class MetricsNode(Node):
 
     def _count(self, rec: RunRecord) -> None:
         """Returns nothing; adds the record's new lost steps and failed writes to their counters."""
-        lost, errors = rec.lost, rec.record.errors + rec.trajectory.errors
-        counted = self.counted.get(id(rec), (0, 0))
-        if lost > counted[0]:
-            SWARM_STEPS_LOST.labels(*self.ids).inc(lost - counted[0])
-        if errors > counted[1]:
-            SWARM_RECORD_WRITE_ERRORS.labels(*self.ids).inc(errors - counted[1])
-        self.counted[id(rec)] = (lost, errors)
+        lost, errors = rec.unreported()
+        if lost:
+            SWARM_STEPS_LOST.labels(*self.ids).inc(lost)
+        if errors:
+            SWARM_RECORD_WRITE_ERRORS.labels(*self.ids).inc(errors)
 
     def _on_agent_stats(self, stats: AgentStats) -> None:
         rec = self.record
@@ -249,7 +246,6 @@ class MetricsNode(Node):
         """Writes a run's summary (with its stop message, if one came); returns it."""
         summary = record.finish(stop)
         self._count(record)
-        self.counted.pop(id(record), None)
         self.unwritten += record.unwritten
         SWARM_RUNS.labels(*self.ids, stop.reason if stop else "unfinished").inc()
         self.log.info("run %s recorded: %d steps, info received %.3f", summary["run_id"], summary["steps"],

@@ -102,10 +102,17 @@ class RunRecord:
         self.written = -1  # the last step t accounted for in record.jsonl (a step or a lost line)
         self.lost = 0
         self.unwritten: list[AppendFile] = []  # after finish: the files whose last bytes wait for space
+        self._reported = (0, 0)  # (lost steps, failed writes) the service's counters have seen
         self._line({"type": "start", **start.model_dump(mode="json")})
 
     def _line(self, obj: dict) -> None:
         self.record.write(json.dumps(obj) + "\n")
+
+    def unreported(self) -> tuple[int, int]:
+        """Returns the lost steps and failed writes since the last call (what the service's counters have not seen)."""
+        now = (self.lost, self.record.errors + self.trajectory.errors)
+        new, self._reported = (now[0] - self._reported[0], now[1] - self._reported[1]), now
+        return new
 
     def fits(self, msg: StepRecord | AgentStats | RunControl) -> bool:
         """Returns whether a valid message of this run is of its N robots (one of another N would break the record)."""
